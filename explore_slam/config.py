@@ -1,0 +1,305 @@
+"""Configuration: one pydantic model per part, YAML in and out.
+
+Every field states its unit. Unknown keys are rejected with the closest valid
+key named, so a typo never silently falls back to a default. Each component
+receives only its own section (``Lidar(config.sensor)``, ``PoseGraph(config.slam)``).
+"""
+
+from __future__ import annotations
+
+import difflib
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from explore_slam.errors import ConfigError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+class SensorConfig(_Section):
+    """The simulated 360-degree laser scanner."""
+
+    n_beams: int = Field(360, ge=8, le=7200)
+    """Number of beams, evenly spaced over 360 degrees (beam 0 points backwards, at -pi)."""
+    max_range_m: float = Field(6.0, gt=0.0, le=100.0)
+    """Maximum range in metres; a beam with no obstacle within it reports no hit."""
+    range_sigma_m: float = Field(0.01, ge=0.0, le=1.0)
+    """Standard deviation of the Gaussian range noise in metres (0 under ``noise: off``)."""
+
+
+class MotionConfig(_Section):
+    """The circular robot and its odometry motion model (Thrun et al., sec. 5.4)."""
+
+    robot_radius_m: float = Field(0.2, gt=0.0, le=5.0)
+    """Radius of the robot's circular footprint in metres."""
+    step_m: float = Field(0.25, gt=0.0, le=10.0)
+    """Longest translation of one odometry reading in metres; longer moves are split."""
+    alpha1: float = Field(0.002, ge=0.0, le=1.0)
+    """Rotation noise from rotation, rad^2 of variance per rad^2 turned."""
+    alpha2: float = Field(0.0005, ge=0.0, le=1.0)
+    """Rotation noise from translation, rad^2 of variance per m^2 driven."""
+    alpha3: float = Field(0.005, ge=0.0, le=1.0)
+    """Translation noise from translation, m^2 of variance per m^2 driven."""
+    alpha4: float = Field(0.0005, ge=0.0, le=1.0)
+    """Translation noise from rotation, m^2 of variance per rad^2 turned."""
+    linear_speed_mps: float = Field(0.5, gt=0.0)
+    """Driving speed in m/s, for the simulated-time timeline only."""
+    angular_speed_radps: float = Field(1.0, gt=0.0)
+    """Turning speed in rad/s, for the simulated-time timeline only."""
+
+
+class GridConfig(_Section):
+    """Log-odds occupancy grids (local maps and the SF global map)."""
+
+    resolution_m: float | None = Field(None, gt=0.0)
+    """Cell size of the estimated maps in metres; ``null`` uses the world's resolution."""
+    l_occ: float = Field(0.85, gt=0.0)
+    """Log-odds added to a cell where a beam ends on an obstacle."""
+    l_free: float = Field(-0.4, lt=0.0)
+    """Log-odds added to a cell a beam passes through."""
+    l_min: float = Field(-4.0, lt=0.0)
+    """Lower clamp of the log-odds."""
+    l_max: float = Field(4.0, gt=0.0)
+    """Upper clamp of the log-odds."""
+    known_threshold: float = Field(0.2, gt=0.0)
+    """A cell is free below ``-known_threshold`` and occupied above ``+known_threshold`` (log-odds)."""
+
+
+class FrontierConfig(_Section):
+    """Frontier detection and segmentation (paper sec. 3.1)."""
+
+    canny_low: int = Field(50, ge=0, le=255)
+    """Lower hysteresis threshold of the Canny edge detector (image 0..255)."""
+    canny_high: int = Field(150, ge=0, le=255)
+    """Upper hysteresis threshold of the Canny edge detector (image 0..255)."""
+    entropy_window: int = Field(5, ge=1, le=51)
+    """Side of the square window W of Eq. 2, in cells (odd)."""
+    entropy_tolerance: float = Field(6.0, ge=0.0)
+    """Minimum window entropy sum H of Eq. 2, in bits, for an edge cell to be a frontier."""
+    bin_deg: float = Field(5.0, gt=0.0, le=90.0)
+    """Width of one bin of the polar histogram, in degrees."""
+    max_segment_deg: float = Field(120.0, gt=0.0, le=360.0)
+    """Segments wider than this are split into ceil(dtheta / max) parts (Fig. 4), degrees."""
+    min_segment_cells: int = Field(3, ge=1)
+    """Segments with fewer frontier cells are dropped (and counted)."""
+
+
+class NavigationConfig(_Section):
+    """Shortest collision-free paths on the estimated maps."""
+
+    clearance_margin_m: float = Field(0.05, ge=0.0)
+    """Extra clearance beyond the robot radius to occupied cells, metres."""
+    unknown_clearance_m: float = Field(0.0, ge=0.0)
+    """Clearance to unknown cells, metres (0 lets the robot drive up to the known boundary)."""
+    goal_tolerance_m: float = Field(1.0, ge=0.0)
+    """A goal is reached at the nearest traversable cell within this distance, metres."""
+
+
+class SlamConfig(_Section):
+    """The GTSAM pose graph and loop closing."""
+
+    enabled: bool = True
+    """Run the pose graph and loop closing (dfs); off uses odometry alone."""
+    optimizer: Literal["isam2", "batch"] = "isam2"
+    """Incremental ISAM2 or batch Levenberg-Marquardt."""
+    prior_sigma_xy_m: float = Field(0.001, gt=0.0)
+    """Prior on the start pose: standard deviation in x and y, metres."""
+    prior_sigma_theta_rad: float = Field(0.001, gt=0.0)
+    """Prior on the start pose: standard deviation of the heading, radians."""
+    odom_sigma_xy_per_m: float = Field(0.05, gt=0.0)
+    """Odometry factor: x/y standard deviation per metre driven (plus a floor of 1 cm)."""
+    odom_sigma_theta_per_m: float = Field(0.03, gt=0.0)
+    """Odometry factor: heading standard deviation per metre driven, radians (floor 0.01)."""
+    loop_sigma_xy_m: float = Field(0.05, gt=0.0)
+    """Loop factor: x/y standard deviation floor of a scan match, metres."""
+    loop_sigma_theta_rad: float = Field(0.02, gt=0.0)
+    """Loop factor: heading standard deviation floor of a scan match, radians."""
+    huber_k: float = Field(1.345, gt=0.0)
+    """Huber threshold of the robust loop noise model, in standard deviations."""
+    match_min_score: float = Field(0.5, ge=0.0, le=1.0)
+    """A scan match below this score (fraction of endpoints on the map's walls) adds no factor."""
+    match_window_sigmas: float = Field(3.0, gt=0.0)
+    """Half-width of the correlative search window in standard deviations of the pose prior."""
+    match_window_min_m: float = Field(0.3, gt=0.0)
+    """Smallest half-width of the translational search window, metres."""
+    match_window_max_m: float = Field(2.0, gt=0.0)
+    """Largest half-width of the translational search window, metres."""
+    chance_loops: bool = True
+    """Look for loop closures by chance at nodes the estimate says the robot is near."""
+    chance_gate_m: float = Field(1.5, gt=0.0)
+    """Gate for chance revisits: estimated distance to a visited node's pose, metres."""
+    corrupt_loop_fraction: float = Field(0.0, ge=0.0, le=1.0)
+    """Testing: fraction of loop measurements replaced by wrong ones on purpose."""
+
+
+class ExplorerConfig(_Section):
+    """The decision loop and its safety limits."""
+
+    max_steps: int = Field(400, ge=1)
+    """Step budget: the run ends ``budget_exhausted`` after this many decision steps."""
+    max_travel_m: float = Field(5000.0, gt=0.0)
+    """Travel budget in metres; the run ends ``budget_exhausted`` past it."""
+    stuck_after: int = Field(8, ge=1)
+    """The run ends ``stuck`` after this many consecutive steps with no progress."""
+    window_m: float = Field(16.0, gt=0.0)
+    """Side of the square window around the robot in which maps are merged and searched, metres."""
+
+
+class ShortestFrontierConfig(_Section):
+    """The paper's baseline: one global map, shortest path to the nearest frontier."""
+
+    group_radius_m: float = Field(1.0, gt=0.0)
+    """Frontier cells within this distance of each other form one group with one representative."""
+
+
+class RunConfig(_Section):
+    """One exploration run: which world, start, planner and seed, and every part's settings."""
+
+    world: str = "corridor"
+    """A shipped world's name or a path to a map_server YAML."""
+    start: int | None = Field(1, ge=1)
+    """Index of the start pose among the world's ``starts``, counting from 1."""
+    start_pose: tuple[float, float, float] | None = None
+    """Explicit start pose ``[x, y, theta]`` in metres and radians (map frame); overrides ``start``."""
+    planner: Literal["dfs", "sf"] = "dfs"
+    """``dfs``: the paper's local-map frontier tree; ``sf``: shortest path to the nearest frontier."""
+    seed: int = Field(0, ge=0)
+    """Seed of the run's random generator (odometry and range noise)."""
+    noise: Literal["default", "off"] = "default"
+    """``off`` makes odometry and ranges exact."""
+
+    sensor: SensorConfig = Field(default_factory=SensorConfig)
+    motion: MotionConfig = Field(default_factory=MotionConfig)
+    grid: GridConfig = Field(default_factory=GridConfig)
+    frontier: FrontierConfig = Field(default_factory=FrontierConfig)
+    navigation: NavigationConfig = Field(default_factory=NavigationConfig)
+    slam: SlamConfig = Field(default_factory=SlamConfig)
+    explorer: ExplorerConfig = Field(default_factory=ExplorerConfig)
+    sf: ShortestFrontierConfig = Field(default_factory=ShortestFrontierConfig)
+
+    @model_validator(mode="after")
+    def _check_start(self) -> RunConfig:
+        if self.start is None and self.start_pose is None:
+            raise ValueError("give either start (an index from 1) or start_pose [x, y, theta]")
+        return self
+
+    def effective(self) -> RunConfig:
+        """The config the run really uses: ``noise: off`` zeroes every noise parameter."""
+        if self.noise == "default":
+            return self
+        cfg = self.model_copy(deep=True)
+        cfg.sensor.range_sigma_m = 0.0
+        for name in ("alpha1", "alpha2", "alpha3", "alpha4"):
+            setattr(cfg.motion, name, 0.0)
+        return cfg
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+def _model_at(loc: tuple[Any, ...], root: type[BaseModel]) -> type[BaseModel] | None:
+    model: type[BaseModel] = root
+    for part in loc:
+        field = model.model_fields.get(str(part))
+        if field is None:
+            return None
+        ann = field.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            model = ann
+        else:
+            return None
+    return model
+
+
+def _explain(err: ValidationError, root: type[BaseModel]) -> str:
+    first = err.errors()[0]
+    loc = tuple(first.get("loc", ()))
+    dotted = ".".join(str(p) for p in loc) or "(top level)"
+    if first.get("type") == "extra_forbidden":
+        parent = _model_at(loc[:-1], root)
+        valid = sorted(parent.model_fields) if parent is not None else []
+        close = difflib.get_close_matches(str(loc[-1]), valid, n=1)
+        hint = f"; did you mean '{'.'.join([*map(str, loc[:-1]), close[0]])}'?" if close else ""
+        return f"unknown config key '{dotted}'{hint}"
+    msg = first.get("msg", "invalid value")
+    if "input" in first and first.get("type") != "missing":
+        return f"config '{dotted}': {msg} (got {first['input']!r})"
+    return f"config '{dotted}': {msg}"
+
+
+def parse_config(data: dict[str, Any] | None) -> RunConfig:
+    """Validate a nested dict (from YAML or ``--set``) into a :class:`RunConfig`."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError("config must be a mapping of sections to settings")
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_explain(err, RunConfig)) from None
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """Read a YAML config file into a dict (not yet validated)."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {p}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read config file {p}: {exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark is not None else ""
+        raise ConfigError(f"malformed YAML in {p}{where}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {p} must hold a mapping, not {type(data).__name__}")
+    return data
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``section.key=value`` strings to a nested dict; values are parsed as YAML."""
+    out: dict[str, Any] = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got '{item}'")
+        key, raw = item.split("=", 1)
+        parts = [p for p in key.strip().split(".") if p]
+        if not parts:
+            raise ConfigError(f"--set expects key=value, got '{item}'")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError:
+            value = raw
+        node = out
+        for part in parts[:-1]:
+            child = node.get(part)
+            if not isinstance(child, dict):
+                child = {}
+                node[part] = child
+            node = child
+        node[parts[-1]] = value
+    return out
+
+
+def build_config(
+    config_file: str | Path | None = None,
+    overrides: list[str] | None = None,
+    **fields: Any,
+) -> RunConfig:
+    """Config file, then ``--set`` overrides, then explicit fields (the CLI's options)."""
+    data = load_config_file(config_file) if config_file is not None else {}
+    data = apply_overrides(data, overrides or [])
+    for key, value in fields.items():
+        if value is not None:
+            data[key] = value
+    return parse_config(data)

@@ -1,0 +1,270 @@
+"""Log-odds occupancy grids: frames, scan integration, probability, tri-state and entropy views.
+
+A grid is a numpy array indexed ``[row, col] = [y, x]`` in its own metric frame:
+cell ``(r, c)`` covers ``[ox + c*res, ox + (c+1)*res) x [oy + r*res, oy + (r+1)*res)``,
+where ``(ox, oy)`` is the metric position of the lower-left corner of cell ``(0, 0)``
+(``origin``) and ``res`` the cell size in metres. Row 0 is the lowest ``y``, as in a
+map_server map once its image is flipped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numba
+import numpy as np
+
+from explore_slam.config import GridConfig
+
+#: Tri-state values of :meth:`OccupancyGrid.tristate`.
+UNKNOWN = np.int8(-1)
+FREE = np.int8(0)
+OCCUPIED = np.int8(1)
+
+
+@dataclass(frozen=True)
+class GridFrame:
+    """Where a grid lies in its metric frame: cell size, lower-left corner and shape."""
+
+    resolution: float
+    """Cell size in metres."""
+    origin: tuple[float, float]
+    """Metric ``(x, y)`` of the lower-left corner of cell ``(0, 0)``."""
+    shape: tuple[int, int]
+    """``(rows, cols)``."""
+
+    @classmethod
+    def around(cls, center: tuple[float, float], half_size_m: float, resolution: float) -> GridFrame:
+        """A square frame of side ``2 * half_size_m`` centred on ``center`` (cells aligned to 0)."""
+        n = int(math.ceil(half_size_m / resolution))
+        cx = math.floor(center[0] / resolution)
+        cy = math.floor(center[1] / resolution)
+        origin = ((cx - n) * resolution, (cy - n) * resolution)
+        return cls(resolution, origin, (2 * n + 1, 2 * n + 1))
+
+    def xy_to_cell(self, xy: np.ndarray) -> np.ndarray:
+        """Metric points ``(N, 2)`` as ``[x, y]`` to integer cells ``(N, 2)`` as ``[row, col]``."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        col = np.floor((xy[:, 0] - self.origin[0]) / self.resolution).astype(np.int64)
+        row = np.floor((xy[:, 1] - self.origin[1]) / self.resolution).astype(np.int64)
+        return np.stack([row, col], axis=1)
+
+    def cell_to_xy(self, rc: np.ndarray) -> np.ndarray:
+        """Cells ``(N, 2)`` as ``[row, col]`` to the metric centres ``(N, 2)`` as ``[x, y]``."""
+        rc = np.asarray(rc, dtype=float).reshape(-1, 2)
+        x = self.origin[0] + (rc[:, 1] + 0.5) * self.resolution
+        y = self.origin[1] + (rc[:, 0] + 0.5) * self.resolution
+        return np.stack([x, y], axis=1)
+
+    def contains(self, rc: np.ndarray) -> np.ndarray:
+        """Boolean ``(N,)``: which cells ``(N, 2)`` lie inside the grid."""
+        rc = np.asarray(rc).reshape(-1, 2)
+        return (
+            (rc[:, 0] >= 0) & (rc[:, 0] < self.shape[0]) & (rc[:, 1] >= 0) & (rc[:, 1] < self.shape[1])
+        )
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """``(xmin, ymin, xmax, ymax)`` in metres."""
+        x0, y0 = self.origin
+        return (x0, y0, x0 + self.shape[1] * self.resolution, y0 + self.shape[0] * self.resolution)
+
+
+class OccupancyGrid:
+    """A log-odds occupancy grid (float32, ``[row, col] = [y, x]``) in its own frame."""
+
+    def __init__(self, logodds: np.ndarray, frame: GridFrame, config: GridConfig | None = None):
+        if logodds.shape != frame.shape:
+            raise ValueError(f"logodds shape {logodds.shape} does not match frame {frame.shape}")
+        self.logodds = np.ascontiguousarray(logodds, dtype=np.float32)
+        self.frame = frame
+        self.config = config or GridConfig()
+
+    @classmethod
+    def empty(cls, frame: GridFrame, config: GridConfig | None = None) -> OccupancyGrid:
+        return cls(np.zeros(frame.shape, dtype=np.float32), frame, config)
+
+    def copy(self) -> OccupancyGrid:
+        return OccupancyGrid(self.logodds.copy(), self.frame, self.config)
+
+    @property
+    def resolution(self) -> float:
+        return self.frame.resolution
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.frame.shape
+
+    # ----------------------------------------------------------------- views
+    def probability(self) -> np.ndarray:
+        """Occupancy probability P(O) per cell, float32 in [0, 1]; 0.5 is unknown."""
+        return (1.0 / (1.0 + np.exp(-self.logodds))).astype(np.float32)
+
+    def tristate(self) -> np.ndarray:
+        """int8 per cell: :data:`UNKNOWN` (-1), :data:`FREE` (0) or :data:`OCCUPIED` (1)."""
+        t = self.config.known_threshold
+        out = np.full(self.shape, UNKNOWN, dtype=np.int8)
+        out[self.logodds < -t] = FREE
+        out[self.logodds > t] = OCCUPIED
+        return out
+
+    def free_mask(self) -> np.ndarray:
+        return self.logodds < -self.config.known_threshold
+
+    def occupied_mask(self) -> np.ndarray:
+        return self.logodds > self.config.known_threshold
+
+    def known_mask(self) -> np.ndarray:
+        return np.abs(self.logodds) > self.config.known_threshold
+
+    def entropy(self) -> np.ndarray:
+        """Eq. 1: h = -P(O) log2 P(O) - P(E) log2 P(E) per cell, in bits (1 for unknown)."""
+        return entropy_of_logodds(self.logodds)
+
+    # ------------------------------------------------------------ integration
+    def integrate_scan(
+        self,
+        pose: gtsam.Pose2,
+        angles: np.ndarray,
+        ranges: np.ndarray,
+        hits: np.ndarray,
+    ) -> None:
+        """Integrate one scan taken at ``pose`` (the sensor's pose in this grid's frame).
+
+        ``angles`` (n,) are beam angles in radians relative to the heading, ``ranges`` (n,)
+        in metres, ``hits`` (n,) bool. Every cell a beam passes through gets ``l_free``, the
+        cell where a hit beam ends gets ``l_occ`` (taking precedence over free in the same
+        scan), and a beam without a hit frees cells up to its range and marks nothing past it.
+        Each cell is updated at most once per scan.
+        """
+        c = self.config
+        _integrate(
+            self.logodds,
+            float(pose.x()),
+            float(pose.y()),
+            float(pose.theta()),
+            np.ascontiguousarray(angles, dtype=np.float64),
+            np.ascontiguousarray(ranges, dtype=np.float64),
+            np.ascontiguousarray(hits, dtype=np.bool_),
+            self.frame.origin[0],
+            self.frame.origin[1],
+            self.frame.resolution,
+            c.l_free,
+            c.l_occ,
+            c.l_min,
+            c.l_max,
+        )
+
+
+def entropy_of_logodds(logodds: np.ndarray) -> np.ndarray:
+    """Eq. 1 in bits, from log-odds: the binary entropy of P(O) = sigmoid(logodds)."""
+    p = 1.0 / (1.0 + np.exp(-logodds.astype(np.float32)))
+    q = 1.0 - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = -(p * np.log2(p) + q * np.log2(q))
+    return np.nan_to_num(h, nan=0.0).astype(np.float32)
+
+
+@numba.njit(cache=True, nogil=True)
+def _integrate(
+    logodds: np.ndarray,
+    sx: float,
+    sy: float,
+    stheta: float,
+    angles: np.ndarray,
+    ranges: np.ndarray,
+    hits: np.ndarray,
+    ox: float,
+    oy: float,
+    res: float,
+    l_free: float,
+    l_occ: float,
+    l_min: float,
+    l_max: float,
+) -> None:
+    rows, cols = logodds.shape
+    n = angles.shape[0]
+    # Bounding box of the scan, so the scratch marks stay small.
+    max_r = 0.0
+    for i in range(n):
+        if ranges[i] > max_r:
+            max_r = ranges[i]
+    gx = (sx - ox) / res
+    gy = (sy - oy) / res
+    reach = max_r / res + 2.0
+    r0 = max(0, int(math.floor(gy - reach)))
+    r1 = min(rows, int(math.floor(gy + reach)) + 1)
+    c0 = max(0, int(math.floor(gx - reach)))
+    c1 = min(cols, int(math.floor(gx + reach)) + 1)
+    if r0 >= r1 or c0 >= c1:
+        return
+    marks = np.zeros((r1 - r0, c1 - c0), dtype=np.uint8)  # 1 free, 2 occupied
+    for i in range(n):
+        a = stheta + angles[i]
+        rng = ranges[i]
+        ex = gx + math.cos(a) * rng / res
+        ey = gy + math.sin(a) * rng / res
+        _trace(marks, r0, c0, gx, gy, ex, ey, hits[i])
+    for rr in range(r1 - r0):
+        for cc in range(c1 - c0):
+            m = marks[rr, cc]
+            if m == 0:
+                continue
+            v = logodds[r0 + rr, c0 + cc] + (l_occ if m == 2 else l_free)
+            if v < l_min:
+                v = l_min
+            elif v > l_max:
+                v = l_max
+            logodds[r0 + rr, c0 + cc] = v
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _mark(marks: np.ndarray, r0: int, c0: int, row: int, col: int, value: np.uint8) -> None:
+    rr = row - r0
+    cc = col - c0
+    if 0 <= rr < marks.shape[0] and 0 <= cc < marks.shape[1]:
+        if value > marks[rr, cc]:
+            marks[rr, cc] = value
+
+
+@numba.njit(cache=True, nogil=True)
+def _trace(
+    marks: np.ndarray, r0: int, c0: int, x0: float, y0: float, x1: float, y1: float, hit: bool
+) -> None:
+    """Exact cell traversal (Amanatides & Woo) from (x0, y0) to (x1, y1) in cell units."""
+    col = int(math.floor(x0))
+    row = int(math.floor(y0))
+    end_col = int(math.floor(x1))
+    end_row = int(math.floor(y1))
+    dx = x1 - x0
+    dy = y1 - y0
+    step_c = 1 if dx > 0 else -1
+    step_r = 1 if dy > 0 else -1
+    inf = 1e30
+    t_dx = abs(1.0 / dx) if dx != 0.0 else inf
+    t_dy = abs(1.0 / dy) if dy != 0.0 else inf
+    if dx > 0:
+        t_mx = (col + 1 - x0) * t_dx
+    elif dx < 0:
+        t_mx = (x0 - col) * t_dx
+    else:
+        t_mx = inf
+    if dy > 0:
+        t_my = (row + 1 - y0) * t_dy
+    elif dy < 0:
+        t_my = (y0 - row) * t_dy
+    else:
+        t_my = inf
+    free = np.uint8(1)
+    n_steps = abs(end_col - col) + abs(end_row - row)
+    for _ in range(n_steps):
+        _mark(marks, r0, c0, row, col, free)
+        if t_mx < t_my:
+            t_mx += t_dx
+            col += step_c
+        else:
+            t_my += t_dy
+            row += step_r
+    _mark(marks, r0, c0, row, col, np.uint8(2) if hit else free)
