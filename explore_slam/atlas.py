@@ -1,0 +1,209 @@
+"""The map DB of Table 1 and the local-map merge of Algorithm 1.
+
+Every node keeps the grid built from its own scan, in its own frame, forever: it is
+never re-rasterised. A *map* of the DB is a set of member nodes with their poses in
+the map's frame (the frame of its reference node). A new node starts a map of its
+own with pose (0, 0, 0); a loop closure merges the loop nodes' maps into the
+revisited node's map (Algorithm 1), and every node that shared a merged map gets
+its pose in the new map. The merged grid itself is rendered on demand, and only in
+a window around the robot, by placing the member grids at their poses and adding
+their log-odds; so an optimisation of the pose graph only rewrites poses
+(:meth:`Atlas.refresh`) and the cost of a decision does not grow with the map.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import cv2
+import gtsam
+import numpy as np
+
+from explore_slam.config import GridConfig
+from explore_slam.grid import GridFrame, OccupancyGrid
+
+
+@dataclass
+class LocalMap:
+    """A map of the DB: ``{id, gridmap, {node ids}, {pose of each node in this map}}``."""
+
+    id: int
+    reference: int
+    """The node whose frame is this map's frame."""
+    poses: dict[int, gtsam.Pose2] = field(default_factory=dict)
+    """Pose of each member node in this map's frame (``pose_{id, node}`` of Table 1)."""
+
+    @property
+    def nodes(self) -> list[int]:
+        return list(self.poses)
+
+
+class Atlas:
+    """Local grids per node, maps of nodes, and where each map lies in the estimate frame."""
+
+    def __init__(self, config: GridConfig | None = None):
+        self.config = config or GridConfig()
+        self.grids: dict[int, OccupancyGrid] = {}
+        self.grid_poses: dict[int, gtsam.Pose2] = {}
+        """Pose of each node's grid frame in the node's frame."""
+        self.maps: dict[int, LocalMap] = {}
+        self.node_map: dict[int, int] = {}
+        self.frame_pose: dict[int, gtsam.Pose2] = {}
+        """Pose of each map's frame in the estimate (start) frame."""
+        self._next_map = 1
+
+    # ------------------------------------------------------------- building
+    def add_node(
+        self,
+        node_id: int,
+        grid: OccupancyGrid,
+        estimate: gtsam.Pose2,
+        grid_pose: gtsam.Pose2 | None = None,
+    ) -> int:
+        """A new node's local map: a map of its own, the node at (0, 0, 0). Returns the map id.
+
+        ``grid_pose`` is the pose of the grid's frame in the node's frame (identity by
+        default). A node's grid may be kept axis-aligned with the estimate frame as it was
+        when the node was made, so rendering it later needs no resampling by a large angle.
+        """
+        if node_id in self.grids:
+            raise ValueError(f"node {node_id} already has a local map")
+        map_id = self._next_map
+        self._next_map += 1
+        self.grids[node_id] = grid
+        self.grid_poses[node_id] = grid_pose if grid_pose is not None else gtsam.Pose2()
+        self.maps[map_id] = LocalMap(map_id, node_id, {node_id: gtsam.Pose2()})
+        self.node_map[node_id] = map_id
+        self.frame_pose[map_id] = estimate
+        return map_id
+
+    def map_of(self, node_id: int) -> LocalMap:
+        return self.maps[self.node_map[node_id]]
+
+    def pose_in_map(self, node_id: int) -> gtsam.Pose2:
+        return self.map_of(node_id).poses[node_id]
+
+    def estimate(self, node_id: int) -> gtsam.Pose2:
+        """The node's pose in the estimate frame, through its map."""
+        m = self.map_of(node_id)
+        return self.frame_pose[m.id].compose(m.poses[node_id])
+
+    def merge_loop(self, sequence: list[int], relative: dict[int, gtsam.Pose2]) -> int:
+        """Algorithm 1: merge the maps of the loop nodes into the revisited node's map.
+
+        ``sequence`` is the loop ``node_1 -> ... -> node_n`` (``node_1`` revisited);
+        ``relative[i]`` is ``tr_{1,i}``, the corrected pose of node ``i`` relative to
+        ``node_1`` (lines 1-3: the composition of Edge+ along the loop). Returns ``m_1``.
+        """
+        n1 = sequence[0]
+        m1 = self.map_of(n1)
+        pose_m1_n1 = m1.poses[n1]
+        for ni in sequence[1:]:
+            mi_id = self.node_map[ni]
+            if mi_id == m1.id:
+                continue
+            mi = self.maps[mi_id]
+            # Lines 4-7: tr_{m1,mi} = pose_{m1,node1} (+) tr_{1,i} (+) (-)pose_{mi,nodei}.
+            tr = pose_m1_n1.compose(relative[ni]).compose(mi.poses[ni].inverse())
+            # Lines 10-18: every node sharing map_mi moves into map_m1 at its composed pose.
+            for k, pose_mi_k in mi.poses.items():
+                m1.poses[k] = tr.compose(pose_mi_k)
+                self.node_map[k] = m1.id
+            del self.maps[mi_id]
+            del self.frame_pose[mi_id]
+        return m1.id
+
+    def refresh(self, estimates: dict[int, gtsam.Pose2]) -> None:
+        """Rewrite every member pose (and map placement) from corrected node estimates.
+
+        Only poses change; no grid is touched. Nodes missing from ``estimates`` keep theirs.
+        """
+        for m in self.maps.values():
+            ref = estimates.get(m.reference)
+            if ref is None:
+                continue
+            self.frame_pose[m.id] = ref
+            ref_inv = ref.inverse()
+            for k in m.poses:
+                est = estimates.get(k)
+                if est is not None:
+                    m.poses[k] = ref_inv.compose(est)
+
+    # ------------------------------------------------------------ rendering
+    def members_near(
+        self, map_ids: Iterable[int], center: gtsam.Pose2, radius_m: float
+    ) -> list[tuple[int, gtsam.Pose2]]:
+        """Member nodes of ``map_ids`` whose grids may reach within ``radius_m`` of ``center``.
+
+        Returns ``(node, pose of the node in the estimate frame)`` pairs, sorted by node id.
+        """
+        out = []
+        cx, cy = center.x(), center.y()
+        for mid in sorted(set(map_ids)):
+            m = self.maps[mid]
+            fp = self.frame_pose[mid]
+            for k, pk in m.poses.items():
+                g = fp.compose(pk)
+                xmin, ymin, xmax, ymax = self.grids[k].frame.extent
+                reach = math.hypot(max(-xmin, xmax), max(-ymin, ymax))
+                if math.hypot(g.x() - cx, g.y() - cy) <= radius_m + reach:
+                    out.append((k, g))
+        out.sort(key=lambda t: t[0])
+        return out
+
+    def render(
+        self, placed: list[tuple[int, gtsam.Pose2]], frame_pose: gtsam.Pose2, window: GridFrame
+    ) -> OccupancyGrid:
+        """The merged grid of the given nodes, in the frame ``frame_pose`` over ``window``.
+
+        ``placed`` pairs each node with its pose in the estimate frame; its grid is moved
+        into the window (nearest cell, so values are not blurred) and log-odds are added,
+        then clamped: the map merge of Algorithm 1, line 8.
+        """
+        acc = np.zeros(window.shape, dtype=np.float32)
+        frame_inv = frame_pose.inverse()
+        res = window.resolution
+        dst_to_f = np.array(
+            [
+                [res, 0.0, window.origin[0] + 0.5 * res],
+                [0.0, res, window.origin[1] + 0.5 * res],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+        rows, cols = window.shape
+        for k, pose in placed:
+            g = self.grids[k]
+            t_f_k = frame_inv.compose(pose).compose(self.grid_poses[k])
+            gres = g.frame.resolution
+            k_to_pix = np.array(
+                [
+                    [1.0 / gres, 0.0, -g.frame.origin[0] / gres - 0.5],
+                    [0.0, 1.0 / gres, -g.frame.origin[1] / gres - 0.5],
+                    [0.0, 0.0, 1.0],
+                ]
+            )
+            m = k_to_pix @ t_f_k.inverse().matrix() @ dst_to_f
+            warped = cv2.warpAffine(
+                g.logodds,
+                m[:2],
+                (cols, rows),
+                flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0.0,
+            )
+            acc += warped
+        np.clip(acc, self.config.l_min, self.config.l_max, out=acc)
+        return OccupancyGrid(acc, window, self.config)
+
+    def render_maps(
+        self, map_ids: Iterable[int], frame_pose: gtsam.Pose2, window: GridFrame
+    ) -> OccupancyGrid:
+        """Render the maps ``map_ids`` into ``window`` of frame ``frame_pose`` (window-limited)."""
+        xmin, ymin, xmax, ymax = window.extent
+        center_local = gtsam.Point2((xmin + xmax) / 2, (ymin + ymax) / 2)
+        center = frame_pose.transformFrom(center_local)
+        half_diag = math.hypot(xmax - xmin, ymax - ymin) / 2
+        placed = self.members_near(map_ids, gtsam.Pose2(center[0], center[1], 0.0), half_diag)
+        return self.render(placed, frame_pose, window)

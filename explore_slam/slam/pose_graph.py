@@ -1,0 +1,317 @@
+"""The pose graph: odometry and loop factors on the node arrivals, optimised with GTSAM.
+
+This is the only module that drives GTSAM's optimizers. One variable per arrival of the robot
+at a node (integer keys chosen by the caller, 0, 1, 2, ...), all ``gtsam.Pose2`` in the
+estimated map frame (the start node's frame), metres and radians.
+
+Factors:
+
+* a prior on the start pose (``add_prior``);
+* an odometry factor per leg (``add_odometry``): the leg's Edge+ as measured by odometry, with
+  sigmas growing with the distance driven;
+* a robust (Huber) loop factor per scan-matched revisit (``add_loop``). Sec. 4.2, Eq. 4: the
+  composition of the loop's edges ``edge+_{1,2} (+) ... (+) edge+_{n,1}`` must be the identity;
+  here the loop factor says that the composition of the odometry edges from ``i`` to ``j``
+  equals the measured offset between the two arrivals (the identity when the robot stands
+  exactly where it stood before), and the optimizer distributes the disagreement over the
+  loop's edges (the paper's "iterated method").
+
+Noise-model convention (GTSAM's): a ``BetweenFactorPose2`` error lives in the tangent space at
+the measured relative pose, i.e. ``[dx, dy, dtheta]`` in the frame of pose ``j`` (right
+perturbation ``T_j = T_j_hat * Exp(xi)``). Every covariance here (in and out) uses that
+convention; :meth:`covariance` returns the marginal of ``xi`` at a key.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import gtsam
+import numpy as np
+
+from explore_slam.config import SlamConfig
+
+log = logging.getLogger(__name__)
+
+#: Floor of the odometry x/y standard deviation, metres: a zero-length leg (turn in place)
+#: still gets a well-conditioned factor (the SlamConfig docstring states it).
+ODOM_SIGMA_XY_FLOOR_M = 0.01
+#: Floor of the odometry heading standard deviation, radians (SlamConfig docstring).
+ODOM_SIGMA_THETA_FLOOR_RAD = 0.01
+#: ISAM2 relinearisation threshold (tangent-space step below which a variable is not
+#: relinearised), radians or metres.
+ISAM2_RELINEARIZE_THRESHOLD = 0.01
+#: Extra ``ISAM2.update()`` calls after a loop closure, at most; ISAM2 does one Gauss-Newton
+#: step per update, and a loop that moves many poses needs a few to reach the batch answer.
+ISAM2_MAX_EXTRA_UPDATES = 10
+#: Stop the extra ISAM2 updates once no pose moves more than this (metres / radians).
+ISAM2_CONVERGED_STEP = 1e-6
+
+
+def floor_covariance(cov: np.ndarray | None, sigmas: np.ndarray) -> np.ndarray:
+    """A covariance no tighter than ``diag(sigmas**2)`` in any direction.
+
+    ``cov`` (3, 3) or None; ``sigmas`` (3,) floors. In the coordinates whitened by the floor
+    ``D = diag(sigmas)``, eigenvalues below 1 are raised to 1, so the result ``C`` satisfies
+    ``C >= D^2`` (Loewner order), equals ``cov`` whenever ``cov`` already does, and is symmetric
+    positive definite. A missing, non-finite or wrongly shaped ``cov`` gives ``diag(sigmas**2)``.
+    """
+    sigmas = np.asarray(sigmas, dtype=float)
+    floor = np.diag(sigmas**2)
+    if cov is None:
+        return floor
+    cov = np.asarray(cov, dtype=float)
+    if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+        return floor
+    cov = 0.5 * (cov + cov.T)
+    d_inv = 1.0 / sigmas
+    white = cov * d_inv[:, None] * d_inv[None, :]
+    vals, vecs = np.linalg.eigh(white)
+    white = (vecs * np.maximum(vals, 1.0)) @ vecs.T
+    out = white * sigmas[:, None] * sigmas[None, :]
+    return np.asarray(0.5 * (out + out.T))
+
+
+class PoseGraph:
+    """A 2D pose graph of node arrivals with odometry and robust loop factors.
+
+    Typical use at each decision step::
+
+        graph.add_odometry(k - 1, k, odom_leg, distance_m)
+        graph.optimize()
+        window = window_from_covariance(graph.between_covariance(ref, k), cfg)  # scan_match
+        graph.add_loop(ref, k, measured, covariance)   # if the match is ok
+        graph.optimize()
+        corrected = graph.between(ref, k)              # the paper's Edge+ (sec. 4.2)
+    """
+
+    def __init__(self, config: SlamConfig):
+        self.config = config
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._initial = gtsam.Values()  # first guess of every key, never changed
+        self._estimate = gtsam.Values()  # best estimate of every key
+        self._new_factors = gtsam.NonlinearFactorGraph()  # since the last optimize()
+        self._new_values = gtsam.Values()
+        self._keys: set[int] = set()
+        self._loops: list[tuple[int, int]] = []
+        self._loop_since_optimize = False
+        self._has_prior = False
+        self._dirty = False
+        self._cov_cache: dict[int, np.ndarray] = {}
+        self._marginals: gtsam.Marginals | None = None
+        self._isam: gtsam.ISAM2 | None = None
+        if config.optimizer == "isam2":
+            params = gtsam.ISAM2Params()
+            params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
+            params.relinearizeSkip = 1
+            self._isam = gtsam.ISAM2(params)
+
+    # ------------------------------------------------------------------ factors
+    def add_prior(self, key: int, pose: gtsam.Pose2) -> None:
+        """Anchor ``key`` at ``pose`` (map frame) with sigmas ``config.prior_sigma_*``."""
+        c = self.config
+        noise = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([c.prior_sigma_xy_m, c.prior_sigma_xy_m, c.prior_sigma_theta_rad])
+        )
+        self._add_factor(gtsam.PriorFactorPose2(key, pose, noise))
+        if key not in self._keys:
+            self._insert(key, pose)
+        self._has_prior = True
+
+    def add_odometry(self, i: int, j: int, measured: gtsam.Pose2, distance_m: float) -> None:
+        """Odometry factor ``i -> j``: ``measured`` is pose ``j`` in the frame of pose ``i``.
+
+        Sigmas grow with the distance driven on the leg, ``distance_m`` (metres, >= 0):
+        ``max(1 cm, odom_sigma_xy_per_m * d)`` in x and y and
+        ``max(0.01 rad, odom_sigma_theta_per_m * d)`` in heading. If ``j`` is new its initial
+        estimate is ``estimate(i) * measured``. Raises ``KeyError`` if ``i`` is unknown.
+        """
+        if i not in self._keys:
+            raise KeyError(f"odometry from unknown key {i}: add a prior or odometry to it first")
+        c = self.config
+        d = max(0.0, float(distance_m))
+        s_xy = max(ODOM_SIGMA_XY_FLOOR_M, c.odom_sigma_xy_per_m * d)
+        s_th = max(ODOM_SIGMA_THETA_FLOOR_RAD, c.odom_sigma_theta_per_m * d)
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([s_xy, s_xy, s_th]))
+        self._add_factor(gtsam.BetweenFactorPose2(i, j, measured, noise))
+        if j not in self._keys:
+            self._insert(j, self.pose(i).compose(measured))
+
+    def add_loop(
+        self, i: int, j: int, measured: gtsam.Pose2, covariance: np.ndarray | None
+    ) -> None:
+        """Loop factor ``i -> j`` from a scan match: ``measured`` is pose ``j`` in frame ``i``.
+
+        ``covariance`` (3, 3) of ``measured`` in GTSAM's convention (tangent space at pose
+        ``j``: x, y in the frame of ``j``, then heading), or None. It is floored by
+        ``config.loop_sigma_*`` (:func:`floor_covariance`) and wrapped in a Huber m-estimator
+        with threshold ``config.huber_k`` standard deviations, so one wrong match cannot bend the
+        whole graph. Both keys must exist already.
+        """
+        for k in (i, j):
+            if k not in self._keys:
+                raise KeyError(f"loop factor on unknown key {k}")
+        c = self.config
+        cov = floor_covariance(
+            covariance,
+            np.array([c.loop_sigma_xy_m, c.loop_sigma_xy_m, c.loop_sigma_theta_rad]),
+        )
+        base = gtsam.noiseModel.Gaussian.Covariance(cov)
+        robust = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(c.huber_k), base
+        )
+        self._add_factor(gtsam.BetweenFactorPose2(i, j, measured, robust))
+        self._loops.append((i, j))
+        self._loop_since_optimize = True
+
+    # ------------------------------------------------------------- optimisation
+    def optimize(self) -> None:
+        """Bring the estimate up to date with every factor added so far.
+
+        ``config.optimizer == "isam2"``: one incremental ISAM2 update with the new factors,
+        plus up to :data:`ISAM2_MAX_EXTRA_UPDATES` extra updates after a loop closure (until no
+        pose moves more than :data:`ISAM2_CONVERGED_STEP`). ``"batch"``: Levenberg-Marquardt on
+        the whole graph, started from the current estimate. Raises ``ValueError`` without a
+        prior (the graph would be gauge-free and singular).
+        """
+        if not self._dirty:
+            return
+        if not self._has_prior:
+            raise ValueError("the pose graph needs a prior (add_prior) before optimize()")
+        if self._isam is not None:
+            self._isam.update(self._new_factors, self._new_values)
+            if self._loop_since_optimize:
+                prev = self._isam.calculateEstimate()
+                for _ in range(ISAM2_MAX_EXTRA_UPDATES):
+                    self._isam.update()
+                    cur = self._isam.calculateEstimate()
+                    if _max_step(prev, cur) < ISAM2_CONVERGED_STEP:
+                        break
+                    prev = cur
+            self._estimate = self._isam.calculateEstimate()
+        else:
+            initial = gtsam.Values(self._estimate)
+            params = gtsam.LevenbergMarquardtParams()
+            self._estimate = gtsam.LevenbergMarquardtOptimizer(
+                self._graph, initial, params
+            ).optimize()
+        self._new_factors = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        self._loop_since_optimize = False
+        self._dirty = False
+        self._cov_cache.clear()
+        self._marginals = None
+
+    # ------------------------------------------------------------------ queries
+    def pose(self, key: int) -> gtsam.Pose2:
+        """Best estimate of ``key`` in the map frame (the initial guess if added since the last
+        :meth:`optimize`). Raises ``KeyError`` if unknown."""
+        if key not in self._keys:
+            raise KeyError(f"unknown pose key {key}")
+        return self._estimate.atPose2(key)
+
+    def poses(self) -> dict[int, gtsam.Pose2]:
+        """Every key's estimate, in key order."""
+        return {k: self._estimate.atPose2(k) for k in sorted(self._keys)}
+
+    def initial_pose(self, key: int) -> gtsam.Pose2:
+        """The first guess of ``key`` (odometry dead reckoning at the time it was added)."""
+        if key not in self._keys:
+            raise KeyError(f"unknown pose key {key}")
+        return self._initial.atPose2(key)
+
+    def between(self, i: int, j: int) -> gtsam.Pose2:
+        """Corrected relative pose ``estimate(i)^-1 * estimate(j)``: pose ``j`` in frame ``i``
+        (the paper's Edge+ after loop closing, sec. 4.2)."""
+        return self.pose(i).between(self.pose(j))
+
+    def covariance(self, key: int) -> np.ndarray:
+        """Marginal covariance (3, 3) of ``key`` (x, y in the key's own frame, then heading;
+        m^2, rad^2), relative to the prior. Runs :meth:`optimize` first if factors were added
+        since; cached until the next optimisation."""
+        if key not in self._keys:
+            raise KeyError(f"unknown pose key {key}")
+        self.optimize()
+        cached = self._cov_cache.get(key)
+        if cached is None:
+            if self._isam is not None:
+                cached = np.asarray(self._isam.marginalCovariance(key))
+            else:
+                cached = np.asarray(self._batch_marginals().marginalCovariance(key))
+            self._cov_cache[key] = cached
+        return cached.copy()
+
+    def between_covariance(self, i: int, j: int) -> np.ndarray:
+        """Covariance (3, 3) of :meth:`between` ``(i, j)`` in the tangent space at pose ``j``
+        (frame ``j``), from the joint marginal of ``i`` and ``j``: the uncertainty of where the
+        robot is relative to node ``i``, which is what sizes a scan-match window."""
+        for k in (i, j):
+            if k not in self._keys:
+                raise KeyError(f"unknown pose key {k}")
+        self.optimize()
+        if i == j:
+            return np.zeros((3, 3))
+        keys = gtsam.KeyVector([i, j])
+        if self._isam is not None:
+            joint = self._isam.jointMarginalCovariance(keys)
+        else:
+            joint = self._batch_marginals().jointMarginalCovariance(keys)
+        full = np.block([[joint.at(i, i), joint.at(i, j)], [joint.at(j, i), joint.at(j, j)]])
+        h1 = np.zeros((3, 3), order="F")
+        h2 = np.zeros((3, 3), order="F")
+        self.pose(i).between(self.pose(j), h1, h2)
+        jac = np.hstack([h1, h2])
+        out = jac @ full @ jac.T
+        return np.asarray(0.5 * (out + out.T))
+
+    def keys(self) -> list[int]:
+        """Every key, sorted."""
+        return sorted(self._keys)
+
+    @property
+    def n_loops(self) -> int:
+        """Number of loop factors added."""
+        return len(self._loops)
+
+    @property
+    def loops(self) -> list[tuple[int, int]]:
+        """The ``(i, j)`` of every loop factor, in the order added."""
+        return list(self._loops)
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._keys
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+    def error(self) -> float:
+        """Total (robust) factor-graph error at the current estimate (0.5 * sum of squared
+        whitened residuals)."""
+        return float(self._graph.error(self._estimate))
+
+    # ---------------------------------------------------------------- internals
+    def _add_factor(self, factor: gtsam.NonlinearFactor) -> None:
+        self._graph.add(factor)
+        self._new_factors.add(factor)
+        self._dirty = True
+
+    def _insert(self, key: int, pose: gtsam.Pose2) -> None:
+        self._keys.add(key)
+        self._initial.insert(key, pose)
+        self._estimate.insert(key, pose)
+        self._new_values.insert(key, pose)
+        self._dirty = True
+
+    def _batch_marginals(self) -> gtsam.Marginals:
+        if self._marginals is None:
+            self._marginals = gtsam.Marginals(self._graph, self._estimate)
+        return self._marginals
+
+
+def _max_step(a: gtsam.Values, b: gtsam.Values) -> float:
+    """Largest tangent-space change of any pose between two estimates (metres or radians)."""
+    step = 0.0
+    for key in a.keys():
+        d = gtsam.Pose2.Logmap(a.atPose2(key).between(b.atPose2(key)))
+        step = max(step, float(np.max(np.abs(d))))
+    return step

@@ -1,0 +1,251 @@
+"""The frontier tree DB of Table 1: nodes, predicted edges Edge- and actual edges Edge+.
+
+A node is a frontier target registered at its parent (one per frontier segment,
+Sec. 3.1) and becomes a place with its own local map once the robot arrives there.
+The predicted edge Edge- (relative pose parent -> child in the parent's frame and the
+shortest-path distance) is set when the child is detected. The actual edge Edge+
+is measured by travelling: its distance is recorded here, its relative pose is read
+from the pose graph (through the ``between`` callable given to :meth:`FrontierTree.edge_plus`),
+so there is never a second hand-kept copy of it.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import gtsam
+import numpy as np
+
+
+class NodeState(StrEnum):
+    """Exploration state of a node (the paper's visit flag, plus retirement)."""
+
+    UNVISITED = "unvisited"
+    VISITED = "visited"
+    RETIRED = "retired"
+
+
+@dataclass
+class PredictedEdge:
+    """Edge- of Table 1: where the child lies seen from its parent, before any travel."""
+
+    pose: gtsam.Pose2
+    """Child target relative to the parent node's frame (metres, radians; heading = bearing)."""
+    distance_m: float
+    """Shortest collision-free path length from parent to child in the parent's map, metres."""
+
+
+@dataclass
+class Node:
+    """A node of Table 1: ``{id, id_map, id_parent, flag_visit, {id_child}}``."""
+
+    id: int
+    parent: int | None
+    map_id: int | None = None
+    state: NodeState = NodeState.UNVISITED
+    children: list[int] = field(default_factory=list)
+    edge_minus: PredictedEdge | None = None
+    """Edge- from the parent (None for the root)."""
+    frontier_xy: np.ndarray | None = None
+    """(k, 2) frontier cells of this node's segment, metres, in the parent's frame."""
+    retired_reason: str | None = None
+    depth: int = 0
+
+    @property
+    def visited(self) -> bool:
+        return self.state is NodeState.VISITED
+
+
+class FrontierTree:
+    """Nodes, Edge- and the Edge+ adjacency; ids count from 1 as in the paper's figures."""
+
+    def __init__(self) -> None:
+        self.nodes: dict[int, Node] = {}
+        self._plus: dict[tuple[int, int], float] = {}
+        self._next_id = 1
+
+    # ------------------------------------------------------------- building
+    def add_root(self) -> Node:
+        if self.nodes:
+            raise ValueError("the tree already has a root")
+        return self._new(parent=None, edge=None, frontier_xy=None)
+
+    def add_child(
+        self, parent: int, edge: PredictedEdge, frontier_xy: np.ndarray | None = None
+    ) -> Node:
+        if parent not in self.nodes:
+            raise KeyError(f"no parent node {parent}")
+        node = self._new(parent=parent, edge=edge, frontier_xy=frontier_xy)
+        self.nodes[parent].children.append(node.id)
+        return node
+
+    def _new(
+        self, parent: int | None, edge: PredictedEdge | None, frontier_xy: np.ndarray | None
+    ) -> Node:
+        depth = 0 if parent is None else self.nodes[parent].depth + 1
+        node = Node(
+            id=self._next_id, parent=parent, edge_minus=edge, frontier_xy=frontier_xy, depth=depth
+        )
+        self.nodes[node.id] = node
+        self._next_id += 1
+        return node
+
+    def mark_visited(self, node_id: int, map_id: int) -> None:
+        node = self.nodes[node_id]
+        if node.state is NodeState.RETIRED:
+            raise ValueError(f"node {node_id} is retired and cannot be visited")
+        node.state = NodeState.VISITED
+        node.map_id = map_id
+
+    def retire(self, node_id: int, reason: str) -> None:
+        """Drop an unvisited node without a visit (its frontier became known, or unreachable)."""
+        node = self.nodes[node_id]
+        if node.state is not NodeState.UNVISITED:
+            raise ValueError(f"only unvisited nodes can be retired, node {node_id} is {node.state}")
+        node.state = NodeState.RETIRED
+        node.retired_reason = reason
+
+    def add_edge_plus(self, i: int, j: int, distance_m: float) -> None:
+        """Record an actual traversal between nodes i and j (Edge+ adjacency, symmetric)."""
+        key = (min(i, j), max(i, j))
+        old = self._plus.get(key)
+        self._plus[key] = distance_m if old is None else min(old, distance_m)
+
+    # -------------------------------------------------------------- queries
+    def __len__(self) -> int:
+        return len(self.nodes)
+
+    def __iter__(self) -> Iterator[Node]:
+        return iter(self.nodes.values())
+
+    @property
+    def root(self) -> Node:
+        return self.nodes[1]
+
+    def unvisited_children(self, node_id: int) -> list[Node]:
+        return [
+            self.nodes[c]
+            for c in self.nodes[node_id].children
+            if self.nodes[c].state is NodeState.UNVISITED
+        ]
+
+    def any_unvisited(self) -> bool:
+        return any(n.state is NodeState.UNVISITED for n in self.nodes.values())
+
+    def count(self, state: NodeState) -> int:
+        return sum(1 for n in self.nodes.values() if n.state is state)
+
+    def edges_plus(self) -> dict[tuple[int, int], float]:
+        return dict(self._plus)
+
+    def edge_plus(
+        self, i: int, j: int, between: Callable[[int, int], gtsam.Pose2]
+    ) -> tuple[gtsam.Pose2, float]:
+        """Edge+ of Table 1 between two visited nodes: (relative pose from the graph, distance)."""
+        key = (min(i, j), max(i, j))
+        if key not in self._plus:
+            raise KeyError(f"no actual edge between {i} and {j}")
+        return between(i, j), self._plus[key]
+
+    def ancestors(self, node_id: int) -> list[int]:
+        out = []
+        p = self.nodes[node_id].parent
+        while p is not None:
+            out.append(p)
+            p = self.nodes[p].parent
+        return out
+
+    def check_tree(self) -> None:
+        """Raise AssertionError unless parent/children links form one tree rooted at node 1."""
+        roots = [n.id for n in self.nodes.values() if n.parent is None]
+        assert roots == [1] or not self.nodes, f"roots {roots}"
+        for n in self.nodes.values():
+            for c in n.children:
+                assert self.nodes[c].parent == n.id, f"child {c} of {n.id} has another parent"
+            if n.parent is not None:
+                assert n.id in self.nodes[n.parent].children, f"{n.id} missing from its parent"
+        seen: set[int] = set()
+        stack = [1] if self.nodes else []
+        while stack:
+            k = stack.pop()
+            assert k not in seen, f"cycle through {k}"
+            seen.add(k)
+            stack.extend(self.nodes[k].children)
+        assert seen == set(self.nodes), "unreachable nodes"
+
+    def shortest_sequence(
+        self,
+        start: int,
+        goal: int,
+        positions: dict[int, tuple[float, float]],
+        skip: tuple[int, int] | None = None,
+    ) -> list[int] | None:
+        """A* over Edge+ (Sec. 4.2.1): the shortest node sequence start -> goal.
+
+        ``positions`` gives node positions (metres) for the straight-line heuristic;
+        ``skip`` leaves one edge out (the leg just travelled, so a loop is not trivial).
+        """
+        adj: dict[int, list[tuple[int, float]]] = {}
+        # The straight line is a lower bound of Edge+ only where an edge is at least as long
+        # as the line between its ends' positions; estimated positions can break that (drift,
+        # a corrected graph), so the heuristic is scaled down until it is consistent again
+        # (0, i.e. Dijkstra, if an edge end has no position). Keeps the result the shortest.
+        scale = 1.0
+        for (a, b), d in self._plus.items():
+            if skip is not None and {a, b} == set(skip):
+                continue
+            adj.setdefault(a, []).append((b, d))
+            adj.setdefault(b, []).append((a, d))
+            if a not in positions or b not in positions:
+                scale = 0.0
+            else:
+                line = math.dist(positions[a], positions[b])
+                if line > d:
+                    scale = min(scale, d / line)
+
+        def h(k: int) -> float:
+            if k not in positions or goal not in positions:
+                return 0.0
+            (x0, y0), (x1, y1) = positions[k], positions[goal]
+            return scale * math.hypot(x1 - x0, y1 - y0)
+
+        best = {start: 0.0}
+        came: dict[int, int] = {}
+        heap = [(h(start), 0.0, start)]
+        closed: set[int] = set()
+        while heap:
+            _, g, k = heapq.heappop(heap)
+            if k in closed:
+                continue
+            if k == goal:
+                seq = [k]
+                while seq[-1] != start:
+                    seq.append(came[seq[-1]])
+                return seq[::-1]
+            closed.add(k)
+            for nb, d in adj.get(k, []):
+                ng = g + d
+                if ng < best.get(nb, math.inf):
+                    best[nb] = ng
+                    came[nb] = k
+                    heapq.heappush(heap, (ng + h(nb), ng, nb))
+        return None
+
+
+def format_loop(sequence: list[int], current: int | None = None) -> str:
+    """The paper's loop notation for a loop sequence ``node_1 -> ... -> node_n`` (Eq. 4).
+
+    ``sequence[0]`` is the revisited node. An induced child-to-parent loop ``[20, 23]``
+    reads ``20->23->20``. When the robot arrived at a new node ``current`` that turned out
+    to be the revisited place, ``sequence`` ends with ``current`` and the text reads
+    ``28=20->23->25->28=20`` (Fig. 9).
+    """
+    if current is None or current == sequence[0]:
+        return "->".join(str(k) for k in [*sequence, sequence[0]])
+    same = f"{current}={sequence[0]}"
+    inner = [str(k) for k in sequence[1:] if k != current]
+    return "->".join([same, *inner, same])

@@ -1,0 +1,229 @@
+"""PoseGraph: known answers on square loops, batch vs ISAM2, robustness, marginals."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from explore_slam.config import SlamConfig
+from explore_slam.slam.pose_graph import PoseGraph, floor_covariance
+
+SIDE_STEPS = 4  # poses per side of the square
+STEP_M = 1.0  # metres per odometry leg
+
+
+def square_path(laps: int) -> list[gtsam.Pose2]:
+    """True poses around a 4 m x 4 m square, counter-clockwise, one pose per metre; the
+    robot turns 90 degrees at each corner. Pose k * 16 is the start pose again."""
+    poses = [gtsam.Pose2()]
+    for _ in range(laps * 4):
+        for s in range(SIDE_STEPS):
+            turn = math.pi / 2 if s == SIDE_STEPS - 1 else 0.0
+            poses.append(poses[-1].compose(gtsam.Pose2(STEP_M, 0.0, turn)))
+    return poses
+
+
+def noisy_legs(
+    truth: list[gtsam.Pose2], rng: np.random.Generator, sxy: float, sth: float
+) -> list[gtsam.Pose2]:
+    legs = []
+    for a, b in itertools.pairwise(truth):
+        d = a.between(b)
+        legs.append(
+            gtsam.Pose2(
+                d.x() + rng.normal(0, sxy),
+                d.y() + rng.normal(0, sxy),
+                d.theta() + rng.normal(0, sth),
+            )
+        )
+    return legs
+
+
+def build(
+    cfg: SlamConfig,
+    legs: list[gtsam.Pose2],
+    loops: list[tuple[int, int, gtsam.Pose2]],
+    optimize_each_step: bool = True,
+) -> PoseGraph:
+    """The explorer's use: odometry then optimize every step, loops when their j arrives."""
+    g = PoseGraph(cfg)
+    g.add_prior(0, gtsam.Pose2())
+    by_j: dict[int, list[tuple[int, gtsam.Pose2]]] = {}
+    for i, j, m in loops:
+        by_j.setdefault(j, []).append((i, m))
+    for k, leg in enumerate(legs, start=1):
+        g.add_odometry(k - 1, k, leg, STEP_M)
+        for i, m in by_j.get(k, []):
+            g.add_loop(i, k, m, None)
+        if optimize_each_step:
+            g.optimize()
+    g.optimize()
+    return g
+
+
+def pose_error(a: gtsam.Pose2, b: gtsam.Pose2) -> float:
+    return float(np.hypot(a.x() - b.x(), a.y() - b.y()))
+
+
+def max_error(g: PoseGraph, truth: list[gtsam.Pose2]) -> float:
+    return max(pose_error(g.pose(k), t) for k, t in enumerate(truth))
+
+
+@pytest.mark.parametrize("optimizer", ["isam2", "batch"])
+def test_square_loop_converges_to_truth(optimizer: str) -> None:
+    truth = square_path(laps=1)  # 17 poses, 16 == 0
+    rng = np.random.default_rng(3)
+    legs = noisy_legs(truth, rng, sxy=0.03, sth=0.02)
+    g = build(SlamConfig(optimizer=optimizer), legs, [(0, 16, gtsam.Pose2())])
+    # Dead reckoning ends far from the start; the loop closure pulls every pose in.
+    dead = gtsam.Pose2()
+    for leg in legs:
+        dead = dead.compose(leg)
+    assert pose_error(dead, truth[-1]) > 0.3
+    assert max_error(g, truth) < 0.15
+    # Eq. 4: the loop's edges compose to the identity, up to the loop factor's sigmas.
+    assert pose_error(g.pose(16), g.pose(0)) < 0.05
+    assert abs(g.between(0, 16).theta()) < 0.02
+    assert g.n_loops == 1
+
+
+def test_batch_and_isam2_agree() -> None:
+    truth = square_path(laps=3)  # 49 poses
+    rng = np.random.default_rng(7)
+    legs = noisy_legs(truth, rng, sxy=0.05, sth=0.03)
+    loops = []
+    for j in range(16, 49, 4):  # every corner revisit: 9 loops
+        i = j - 16
+        loops.append((i, j, truth[i].between(truth[j])))
+    batch = build(SlamConfig(optimizer="batch"), legs, loops)
+    isam = build(SlamConfig(optimizer="isam2"), legs, loops)
+    assert batch.keys() == isam.keys() == list(range(49))
+    for k in batch.keys():
+        d = gtsam.Pose2.Logmap(batch.pose(k).between(isam.pose(k)))
+        assert np.max(np.abs(d)) < 1e-3, k
+    # Marginals agree too.
+    np.testing.assert_allclose(batch.covariance(48), isam.covariance(48), rtol=1e-2, atol=1e-5)
+
+
+def test_wrong_loop_closure_is_downweighted_by_huber() -> None:
+    truth = square_path(laps=3)
+    rng = np.random.default_rng(11)
+    legs = noisy_legs(truth, rng, sxy=0.02, sth=0.01)
+    loops = [(j - 16, j, truth[j - 16].between(truth[j])) for j in range(16, 49, 4)]
+    # One wrong closure: pose 30 claimed to be 2 m beside pose 10 where it really is.
+    wrong = truth[10].between(truth[30]).compose(gtsam.Pose2(2.0, 0.0, 0.0))
+    loops.append((10, 30, wrong))
+    robust = build(SlamConfig(), legs, loops)
+    plain = build(SlamConfig(huber_k=1e6), legs, loops)  # Huber with k = inf: Gaussian
+    clean = build(SlamConfig(), legs, loops[:-1])
+    err_robust = max_error(robust, truth)
+    err_plain = max_error(plain, truth)
+    err_clean = max_error(clean, truth)
+    assert err_clean < 0.1
+    assert err_robust < 0.25  # stated tolerance with the outlier
+    assert err_plain > 2.0 * err_robust  # the Gaussian model bends the graph much more
+    assert err_plain > 0.3
+
+
+@pytest.mark.parametrize("optimizer", ["isam2", "batch"])
+def test_covariance_shrinks_after_loop_closure(optimizer: str) -> None:
+    truth = square_path(laps=1)
+    legs = noisy_legs(truth, np.random.default_rng(0), 0.02, 0.01)
+    g = build(SlamConfig(optimizer=optimizer), legs, [])
+    before = np.trace(g.covariance(16))
+    g.add_loop(0, 16, gtsam.Pose2(), None)
+    g.optimize()
+    after = np.trace(g.covariance(16))
+    assert after < 0.2 * before
+    cov = g.covariance(16)
+    np.testing.assert_allclose(cov, cov.T)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_between_is_the_composition() -> None:
+    truth = square_path(laps=1)
+    legs = noisy_legs(truth, np.random.default_rng(1), 0.05, 0.03)
+    g = build(SlamConfig(), legs, [(0, 16, gtsam.Pose2())])
+    for i, j in [(0, 5), (3, 12), (16, 2), (7, 7)]:
+        b = g.between(i, j)
+        assert g.pose(i).compose(b).equals(g.pose(j), 1e-9)
+        assert b.equals(g.pose(i).inverse().compose(g.pose(j)), 1e-9)
+
+
+def test_initial_estimate_is_dead_reckoning_before_optimize() -> None:
+    g = PoseGraph(SlamConfig())
+    g.add_prior(0, gtsam.Pose2(1.0, 2.0, 0.5))
+    leg = gtsam.Pose2(1.0, 0.5, 0.3)
+    g.add_odometry(0, 1, leg, 1.1)
+    assert 1 in g and 2 not in g
+    expected = gtsam.Pose2(1.0, 2.0, 0.5).compose(leg)
+    assert g.pose(1).equals(expected, 1e-12)
+    g.optimize()
+    assert g.pose(1).equals(expected, 1e-6)  # a chain has nothing to correct
+
+
+@pytest.mark.parametrize("optimizer", ["isam2", "batch"])
+@pytest.mark.parametrize(("distance", "sxy", "sth"), [(2.0, 0.10, 0.06), (0.0, 0.01, 0.01)])
+def test_odometry_sigmas_scale_with_distance(
+    optimizer: str, distance: float, sxy: float, sth: float
+) -> None:
+    # On a chain, the relative pose of consecutive keys has exactly the factor's covariance.
+    g = PoseGraph(SlamConfig(optimizer=optimizer))
+    g.add_prior(0, gtsam.Pose2())
+    g.add_odometry(0, 1, gtsam.Pose2(1.0, 0.0, 0.2), 1.0)
+    g.add_odometry(1, 2, gtsam.Pose2(distance, 0.0, 0.4), distance)
+    cov = g.between_covariance(1, 2)
+    np.testing.assert_allclose(cov, np.diag([sxy**2, sxy**2, sth**2]), rtol=1e-6, atol=1e-12)
+    # The marginal of key 2 includes everything upstream, so it is larger.
+    assert np.trace(g.covariance(2)) > np.trace(cov)
+
+
+def test_loop_covariance_is_floored() -> None:
+    cfg = SlamConfig(loop_sigma_xy_m=0.05, loop_sigma_theta_rad=0.02)
+    floor = np.array([cfg.loop_sigma_xy_m, cfg.loop_sigma_xy_m, cfg.loop_sigma_theta_rad])
+    tiny = np.diag([1e-8, 1e-8, 1e-9])
+    out = floor_covariance(tiny, floor)
+    assert np.all(np.linalg.eigvalsh(out - np.diag(floor**2)) > -1e-12)
+    np.testing.assert_allclose(out, np.diag(floor**2), atol=1e-12)
+    big = np.array([[0.04, 0.01, 0.0], [0.01, 0.09, 0.002], [0.0, 0.002, 0.01]])
+    np.testing.assert_allclose(floor_covariance(big, floor), big, atol=1e-12)
+    # A narrow direction is raised, a wide one kept.
+    mixed = np.diag([1.0, 1e-6, 1.0])
+    out = floor_covariance(mixed, floor)
+    np.testing.assert_allclose(np.diag(out), [1.0, floor[1] ** 2, 1.0], atol=1e-12)
+    np.testing.assert_allclose(floor_covariance(None, floor), np.diag(floor**2))
+    np.testing.assert_allclose(floor_covariance(np.full((3, 3), np.nan), floor), np.diag(floor**2))
+
+    # In the graph: a loop given a near-zero covariance acts with the floor's sigmas.
+    g1 = PoseGraph(cfg)
+    g2 = PoseGraph(cfg)
+    for g, cov in ((g1, tiny), (g2, None)):
+        g.add_prior(0, gtsam.Pose2())
+        g.add_odometry(0, 1, gtsam.Pose2(1.0, 0.0, 0.0), 1.0)
+        g.add_odometry(1, 2, gtsam.Pose2(-0.9, 0.05, 0.01), 1.0)
+        g.add_loop(0, 2, gtsam.Pose2(), cov)
+        g.optimize()
+    assert g1.pose(2).equals(g2.pose(2), 1e-9)
+
+
+def test_misuse_raises() -> None:
+    g = PoseGraph(SlamConfig())
+    with pytest.raises(KeyError):
+        g.add_odometry(0, 1, gtsam.Pose2(), 1.0)
+    with pytest.raises(KeyError):
+        g.pose(0)
+    g2 = PoseGraph(SlamConfig())
+    g2.add_prior(0, gtsam.Pose2())
+    g2.add_odometry(0, 1, gtsam.Pose2(1, 0, 0), 1.0)
+    with pytest.raises(KeyError):
+        g2.add_loop(0, 5, gtsam.Pose2(), None)
+    # No prior: refuse instead of a singular system.
+    g3 = PoseGraph(SlamConfig())
+    g3._insert(0, gtsam.Pose2())  # only way in without a prior
+    g3.add_odometry(0, 1, gtsam.Pose2(1, 0, 0), 1.0)
+    with pytest.raises(ValueError, match="prior"):
+        g3.optimize()
