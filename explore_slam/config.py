@@ -16,6 +16,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from explore_slam.errors import ConfigError
 
+#: Odometry sigma per metre the pose graph uses under ``noise: off`` (its floors still apply).
+EXACT_ODOMETRY_SIGMA = 1e-4
+
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
@@ -67,7 +70,10 @@ class GridConfig(_Section):
     l_max: float = Field(4.0, gt=0.0)
     """Upper clamp of the log-odds."""
     known_threshold: float = Field(0.2, gt=0.0)
-    """A cell is free below ``-known_threshold`` and occupied above ``+known_threshold`` (log-odds)."""
+    """A cell is free below ``-known_threshold``, occupied above ``+known_threshold`` (log-odds)."""
+    hit_extension_m: float = Field(0.05, ge=0.0)
+    """Hit endpoints are pushed this far along the beam before mapping, metres: a return from a
+    surface on a cell boundary then marks the obstacle cell, not the free cell in front of it."""
 
 
 class FrontierConfig(_Section):
@@ -87,6 +93,13 @@ class FrontierConfig(_Section):
     """Segments wider than this are split into ceil(dtheta / max) parts (Fig. 4), degrees."""
     min_segment_cells: int = Field(3, ge=1)
     """Segments with fewer frontier cells are dropped (and counted)."""
+    cross_check: Literal["paper", "neighbours"] = "neighbours"
+    """Maps merged for the cross-check of Fig. 3: ``paper`` = current, parent and previous;
+    ``neighbours`` adds the maps of visited nodes within two sensor ranges (see local_tree.py)."""
+    unknown_opening_cells: int = Field(3, ge=1, le=15)
+    """Side in cells of the square morphological opening applied to the unknown mask before the
+    free/unknown boundary test (not in the paper): unknown specks narrower than this, such as
+    the gaps one scan leaves between beams at long range, border no frontier. 1 disables it."""
 
 
 class NavigationConfig(_Section):
@@ -129,6 +142,9 @@ class SlamConfig(_Section):
     """Smallest half-width of the translational search window, metres."""
     match_window_max_m: float = Field(2.0, gt=0.0)
     """Largest half-width of the translational search window, metres."""
+    match_ambiguity_ratio: float = Field(0.9, gt=0.0, le=1.0)
+    """A scan match is ambiguous (no factor) when a distinct pose (endpoints >= 3 field sigmas
+    away on average) scores at least this fraction of the best score (dimensionless)."""
     chance_loops: bool = True
     """Look for loop closures by chance at nodes the estimate says the robot is near."""
     chance_gate_m: float = Field(1.5, gt=0.0)
@@ -165,9 +181,9 @@ class RunConfig(_Section):
     start: int | None = Field(1, ge=1)
     """Index of the start pose among the world's ``starts``, counting from 1."""
     start_pose: tuple[float, float, float] | None = None
-    """Explicit start pose ``[x, y, theta]`` in metres and radians (map frame); overrides ``start``."""
+    """Explicit start pose ``[x, y, theta]`` (metres, radians, map frame); overrides ``start``."""
     planner: Literal["dfs", "sf"] = "dfs"
-    """``dfs``: the paper's local-map frontier tree; ``sf``: shortest path to the nearest frontier."""
+    """``dfs``: the paper's local-map frontier tree; ``sf``: shortest path to nearest frontier."""
     seed: int = Field(0, ge=0)
     """Seed of the run's random generator (odometry and range noise)."""
     noise: Literal["default", "off"] = "default"
@@ -196,6 +212,9 @@ class RunConfig(_Section):
         cfg.sensor.range_sigma_m = 0.0
         for name in ("alpha1", "alpha2", "alpha3", "alpha4"):
             setattr(cfg.motion, name, 0.0)
+        # Exact odometry: the pose graph is told so, and loop factors cannot bend it.
+        cfg.slam.odom_sigma_xy_per_m = EXACT_ODOMETRY_SIGMA
+        cfg.slam.odom_sigma_theta_per_m = EXACT_ODOMETRY_SIGMA
         return cfg
 
     def to_yaml(self) -> str:
