@@ -1,0 +1,564 @@
+"""Shortest collision-free paths for a circular robot on the estimated occupancy grids.
+
+The paper moves the robot between frontier nodes along the shortest path in the local
+(merged) map and stores that path length as the predicted edge ``Edge-`` (Table 1); the
+SF baseline (sec. 5) goes to the frontier with the shortest path on the global map. The
+paper does not say how the path is computed; here it is an 8-connected Dijkstra over the
+cells the robot's centre may occupy.
+
+Everything works in one grid's own frame (see :mod:`explore_slam.grid`): cells are
+``[row, col] = [y, x]``, distances in the field are in **cells** (a straight step costs 1,
+a diagonal step ``sqrt(2)``), and metric results are in metres in the grid frame.
+
+Pipeline of :func:`plan`:
+
+1. :func:`traversable_mask`: known-free cells with the robot's clearance to occupied and
+   unknown cells (the configuration space of the disc robot).
+2. :func:`distance_field`: Dijkstra from the start cell (numba, bucket queue).
+3. :func:`nearest_reachable`: the goal cell actually reached, within the goal tolerance.
+4. :func:`extract_path`: descent over the field from the goal back to the start.
+5. :func:`simplify`: drop intermediate cells while the straight segment stays traversable
+   (exact supercover line check), giving the waypoints the robot drives.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numba
+import numpy as np
+
+from explore_slam.config import NavigationConfig
+from explore_slam.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+
+log = logging.getLogger(__name__)
+
+SQRT2 = math.sqrt(2.0)
+"""Cost of a diagonal step, in cells."""
+
+START_SNAP_M = 1.0
+"""A start cell that is not traversable (the robot ended up next to a wall after noise) is
+replaced by the nearest traversable cell within this distance, metres."""
+
+_DEFAULT_SNAP_CELLS = 20.0
+"""Snap radius of :func:`distance_field` when called without one: 1 m at 0.05 m cells."""
+
+_TIE_EPS = 1e-9
+"""Slack on clearance thresholds (in cells^2), so that a clearance of exactly
+``radius + margin`` counts as enough despite the decimal rounding of metres / resolution."""
+
+
+# --------------------------------------------------------------------------- mask
+
+
+def _clear_of(source_is_zero: np.ndarray, need_cells: float) -> np.ndarray:
+    """Bool mask: cells whose centre is at least ``need_cells`` from every zero cell's centre.
+
+    ``source_is_zero`` is uint8 ``(rows, cols)`` with 0 on the cells to keep away from.
+    The exact Euclidean distance transform returns ``sqrt(k)`` for integer squared
+    distances ``k`` (as float32), so the test ``k >= need^2`` becomes one float32
+    comparison against ``sqrt(ceil(need^2))`` without rounding surprises.
+    """
+    if need_cells <= 0.0:
+        return np.ones(source_is_zero.shape, dtype=bool)
+    k_min = math.ceil(need_cells * need_cells - _TIE_EPS)
+    if k_min <= 1:
+        return source_is_zero != 0
+    d = cv2.distanceTransform(source_is_zero, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.asarray(d >= np.sqrt(np.float32(k_min)))
+
+
+def traversable_mask(
+    tristate: np.ndarray,
+    resolution: float,
+    robot_radius_m: float,
+    config: NavigationConfig,
+) -> np.ndarray:
+    """Cells the robot's centre may occupy: bool ``(rows, cols)``.
+
+    ``tristate`` is int8 ``(rows, cols)`` with :data:`~explore_slam.grid.UNKNOWN` (-1),
+    :data:`~explore_slam.grid.FREE` (0) and :data:`~explore_slam.grid.OCCUPIED` (1);
+    ``resolution`` is the cell size in metres. A cell is traversable when it is known
+    free, the distance from its centre to the nearest occupied cell's centre minus half a
+    cell is at least ``robot_radius_m + config.clearance_margin_m``, and the same
+    distance to the nearest unknown cell is at least ``config.unknown_clearance_m``
+    (cells outside the grid count as unknown). Distances come from the exact Euclidean
+    distance transform (``cv2.DIST_MASK_PRECISE``); the half cell makes the test
+    conservative with respect to the cells' extent.
+    """
+    tristate = np.asarray(tristate)
+    if tristate.ndim != 2:
+        raise ValueError(f"tristate must be 2-D, got shape {tristate.shape}")
+    if resolution <= 0.0:
+        raise ValueError(f"resolution must be positive, got {resolution}")
+    free = tristate == FREE
+    need_occ = (robot_radius_m + config.clearance_margin_m) / resolution + 0.5
+    out = free & _clear_of((tristate != OCCUPIED).astype(np.uint8), need_occ)
+    if config.unknown_clearance_m > 0.0:
+        need_unk = config.unknown_clearance_m / resolution + 0.5
+        known = np.zeros((tristate.shape[0] + 2, tristate.shape[1] + 2), dtype=np.uint8)
+        known[1:-1, 1:-1] = tristate != UNKNOWN  # the zero border: outside is unknown
+        out &= _clear_of(known, need_unk)[1:-1, 1:-1]
+    return np.ascontiguousarray(out)
+
+
+# --------------------------------------------------------------------------- Dijkstra
+
+
+_N_BUCKETS = 4
+"""Ring of distance buckets of width 1 cell. While bucket ``k`` is settled, new labels lie in
+``[k + 1, k + 1 + sqrt(2))``, i.e. buckets ``k + 1`` and ``k + 2``; 4 slots index by ``& 3``."""
+
+
+@numba.njit(cache=True, nogil=True)
+def _dijkstra(
+    trav: np.ndarray, start: int, start_cost: float, max_cost: float, dist: np.ndarray
+) -> None:
+    """8-connected Dijkstra from flat cell index ``start`` with initial cost ``start_cost``.
+
+    ``trav`` bool and ``dist`` float64 are C-contiguous ``(rows, cols)``; ``dist`` comes
+    prefilled with inf and is written in place (cells). A diagonal step needs both side
+    cells traversable (no corner cutting); nothing beyond ``max_cost`` is labelled.
+
+    The priority queue is a ring of buckets of width 1 = the smallest edge cost (Dial 1969;
+    Dinitz 1978): a cell in bucket ``floor(d) = k`` can only be improved through a cell of
+    distance ``< d - 1 < k``, so every cell of the lowest bucket is final and the buckets
+    are settled in order, each in insertion order. The labels are bit-identical to a
+    binary-heap Dijkstra (each is ``min fl(d[u] + w)`` over its lower neighbours) at about
+    a third of the time, since a heap's sift comparisons mispredict.
+    """
+    rows, cols = trav.shape
+    t = trav.ravel()
+    d = dist.ravel()
+    cap = 1024
+    buckets = np.empty((_N_BUCKETS, cap), dtype=np.int64)
+    counts = np.zeros(_N_BUCKETS, dtype=np.int64)
+    done = np.zeros(rows * cols, dtype=np.bool_)
+    d[start] = start_cost
+    k = int(start_cost)
+    buckets[k & 3, 0] = start
+    counts[k & 3] = 1
+    pending = 1
+    sq2 = math.sqrt(2.0)
+    while pending > 0:
+        b = k & 3
+        b1 = (k + 1) & 3
+        b2 = (k + 2) & 3
+        i = 0
+        while i < counts[b]:
+            u = buckets[b, i]
+            i += 1
+            if done[u]:  # a duplicate entry (label improved within a later bucket)
+                continue
+            done[u] = True
+            du = d[u]
+            if counts[b1] + 8 > cap or counts[b2] + 8 > cap:
+                grown = np.empty((_N_BUCKETS, 2 * cap), dtype=np.int64)
+                grown[:, :cap] = buckets
+                buckets = grown
+                cap *= 2
+            r = u // cols
+            c = u - r * cols
+            up = r > 0 and t[u - cols]
+            down = r < rows - 1 and t[u + cols]
+            left = c > 0 and t[u - 1]
+            right = c < cols - 1 and t[u + 1]
+            nd = du + 1.0
+            if nd <= max_cost:
+                bb = int(nd) & 3
+                if up and nd < d[u - cols]:
+                    d[u - cols] = nd
+                    buckets[bb, counts[bb]] = u - cols
+                    counts[bb] += 1
+                if down and nd < d[u + cols]:
+                    d[u + cols] = nd
+                    buckets[bb, counts[bb]] = u + cols
+                    counts[bb] += 1
+                if left and nd < d[u - 1]:
+                    d[u - 1] = nd
+                    buckets[bb, counts[bb]] = u - 1
+                    counts[bb] += 1
+                if right and nd < d[u + 1]:
+                    d[u + 1] = nd
+                    buckets[bb, counts[bb]] = u + 1
+                    counts[bb] += 1
+            nd = du + sq2
+            if nd <= max_cost:
+                bb = int(nd) & 3
+                v = u - cols - 1
+                if up and left and t[v] and nd < d[v]:
+                    d[v] = nd
+                    buckets[bb, counts[bb]] = v
+                    counts[bb] += 1
+                v = u - cols + 1
+                if up and right and t[v] and nd < d[v]:
+                    d[v] = nd
+                    buckets[bb, counts[bb]] = v
+                    counts[bb] += 1
+                v = u + cols - 1
+                if down and left and t[v] and nd < d[v]:
+                    d[v] = nd
+                    buckets[bb, counts[bb]] = v
+                    counts[bb] += 1
+                v = u + cols + 1
+                if down and right and t[v] and nd < d[v]:
+                    d[v] = nd
+                    buckets[bb, counts[bb]] = v
+                    counts[bb] += 1
+        counts[b] = 0
+        pending = counts[0] + counts[1] + counts[2] + counts[3]
+        k += 1
+
+
+def _snap_start(
+    traversable: np.ndarray, start: tuple[int, int], radius_cells: float
+) -> tuple[tuple[int, int], float] | None:
+    """The nearest traversable cell within ``radius_cells`` of ``start`` and its distance.
+
+    Distances are between cell centres, in cells; ties go to the first cell in row-major
+    order. ``start`` may lie outside the grid. ``None`` when there is no such cell.
+    """
+    rows, cols = traversable.shape
+    sr, sc = int(start[0]), int(start[1])
+    if 0 <= sr < rows and 0 <= sc < cols and traversable[sr, sc]:
+        return (sr, sc), 0.0
+    if radius_cells < 1.0:
+        return None
+    reach = math.floor(radius_cells)
+    r0, r1 = max(0, sr - reach), min(rows, sr + reach + 1)
+    c0, c1 = max(0, sc - reach), min(cols, sc + reach + 1)
+    if r0 >= r1 or c0 >= c1:
+        return None
+    rr, cc = np.nonzero(traversable[r0:r1, c0:c1])
+    if rr.size == 0:
+        return None
+    d2 = (rr + r0 - sr) ** 2 + (cc + c0 - sc) ** 2
+    i = int(np.argmin(d2))
+    if d2[i] > radius_cells * radius_cells + _TIE_EPS:
+        return None
+    return (int(rr[i] + r0), int(cc[i] + c0)), math.sqrt(float(d2[i]))
+
+
+def distance_field(
+    traversable: np.ndarray,
+    start: tuple[int, int],
+    max_cost_cells: float = math.inf,
+    *,
+    snap_radius_cells: float = _DEFAULT_SNAP_CELLS,
+) -> np.ndarray:
+    """Shortest 8-connected path lengths from ``start``, float64 ``(rows, cols)``, in cells.
+
+    ``traversable`` is bool ``(rows, cols)``; ``start`` is ``(row, col)``. Steps cost 1
+    (straight) and ``sqrt(2)`` (diagonal); a diagonal step is allowed only when both cells
+    beside it are traversable (no cutting a blocked corner). Cells not reachable over
+    traversable cells, or farther than ``max_cost_cells``, are ``inf``.
+
+    If the start cell is not traversable (or outside the grid), the search starts from the
+    nearest traversable cell within ``snap_radius_cells`` (``plan`` passes 1 m worth of
+    cells, :data:`START_SNAP_M`) with that hop's straight-line length as its initial
+    distance; the start cell itself then stays ``inf``. With no such cell, all ``inf``.
+    """
+    trav = np.ascontiguousarray(traversable, dtype=np.bool_)
+    if trav.ndim != 2:
+        raise ValueError(f"traversable must be 2-D, got shape {trav.shape}")
+    dist = np.full(trav.shape, np.inf, dtype=np.float64)
+    snapped = _snap_start(trav, start, snap_radius_cells)
+    if snapped is None:
+        return dist
+    (sr, sc), hop = snapped
+    if hop > max_cost_cells:
+        return dist
+    _dijkstra(trav, sr * trav.shape[1] + sc, hop, float(max_cost_cells), dist)
+    return dist
+
+
+# --------------------------------------------------------------------------- goal, path
+
+
+def nearest_reachable(
+    dist: np.ndarray, goal: tuple[int, int], radius_cells: float
+) -> tuple[int, int] | None:
+    """The reachable cell (finite ``dist``) within ``radius_cells`` of ``goal`` closest to it.
+
+    Distances to the goal are between cell centres, in cells; ties go to the smaller
+    ``dist`` (then the first in row-major order). ``goal`` may lie outside the grid.
+    ``None`` when no reachable cell is that close.
+    """
+    rows, cols = dist.shape
+    gr, gc = int(goal[0]), int(goal[1])
+    reach = math.floor(max(radius_cells, 0.0))
+    r0, r1 = max(0, gr - reach), min(rows, gr + reach + 1)
+    c0, c1 = max(0, gc - reach), min(cols, gc + reach + 1)
+    if r0 >= r1 or c0 >= c1:
+        return None
+    window = dist[r0:r1, c0:c1]
+    rr, cc = np.nonzero(np.isfinite(window))
+    if rr.size == 0:
+        return None
+    d2 = (rr + r0 - gr) ** 2 + (cc + c0 - gc) ** 2
+    ok = d2 <= radius_cells * radius_cells + _TIE_EPS
+    if not np.any(ok):
+        return None
+    rr, cc, d2 = rr[ok], cc[ok], d2[ok]
+    # lexsort: last key is primary; stable, so row-major order breaks the remaining ties.
+    i = int(np.lexsort((window[rr, cc], d2))[0])
+    return int(rr[i] + r0), int(cc[i] + c0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _descend(dist: np.ndarray, gr: int, gc: int) -> np.ndarray:
+    rows, cols = dist.shape
+    # Every step costs at least 1, so the path has at most floor(dist[goal]) + 1 cells.
+    cap = math.floor(dist[gr, gc]) + 1
+    out = np.empty((cap, 2), dtype=np.int64)
+    sq2 = math.sqrt(2.0)
+    r, c = gr, gc
+    out[0, 0] = r
+    out[0, 1] = c
+    k = 1
+    while k < cap:
+        here = dist[r, c]
+        best = np.inf
+        br, bc = -1, -1
+        for dr in range(-1, 2):
+            for dc in range(-1, 2):
+                if dr == 0 and dc == 0:
+                    continue
+                nr, nc = r + dr, c + dc
+                if nr < 0 or nr >= rows or nc < 0 or nc >= cols:
+                    continue
+                dn = dist[nr, nc]
+                if not dn < here:
+                    continue
+                if dr != 0 and dc != 0:
+                    # The field has the same corner rule: both side cells must be reached.
+                    if not (np.isfinite(dist[r, nc]) and np.isfinite(dist[nr, c])):
+                        continue
+                    cand = dn + sq2
+                else:
+                    cand = dn + 1.0
+                if cand < best:
+                    best = cand
+                    br, bc = nr, nc
+        if br < 0:
+            break
+        r, c = br, bc
+        out[k, 0] = r
+        out[k, 1] = c
+        k += 1
+    return out[:k][::-1].copy()
+
+
+def extract_path(dist: np.ndarray, goal: tuple[int, int]) -> np.ndarray:
+    """Cells ``(k, 2)`` int64 ``[row, col]`` from the field's source to ``goal``.
+
+    Descent over the field ``dist`` (from :func:`distance_field`): from the goal, each step
+    goes to the lower neighbour through which the goal side is reached at the smallest
+    ``dist[neighbour] + step cost``; on a Dijkstra field that is exactly ``dist`` of the
+    current cell, so the path length equals ``dist[goal]``. (Taking simply the neighbour
+    with the smallest ``dist`` can pick a diagonal that is longer.) Consecutive cells are
+    8-neighbours and no step cuts a blocked corner. The first cell is the field's source
+    (the start, or the cell it was snapped to). Raises ``ValueError`` if ``goal`` is
+    outside the grid or unreachable.
+    """
+    dist = np.ascontiguousarray(dist, dtype=np.float64)
+    gr, gc = int(goal[0]), int(goal[1])
+    if not (0 <= gr < dist.shape[0] and 0 <= gc < dist.shape[1]):
+        raise ValueError(f"goal {goal} lies outside the grid {dist.shape}")
+    if not np.isfinite(dist[gr, gc]):
+        raise ValueError(f"goal {goal} is not reachable")
+    return _descend(dist, gr, gc)
+
+
+# --------------------------------------------------------------------------- simplify
+
+
+@numba.njit(cache=True, nogil=True)
+def _segment_clear(trav: np.ndarray, r0: int, c0: int, r1: int, c1: int) -> bool:
+    """True when every cell the segment between the two cell centres touches is traversable.
+
+    Exact supercover walk in integer arithmetic: the next crossing is of a vertical grid
+    line when ``(1 + 2 ix) * ny < (1 + 2 iy) * nx``; through a grid vertex, both cells
+    beside it are checked as well.
+    """
+    rows, cols = trav.shape
+    dc = c1 - c0
+    dr = r1 - r0
+    nx = abs(dc)
+    ny = abs(dr)
+    sx = 1 if dc > 0 else -1
+    sy = 1 if dr > 0 else -1
+    r, c = r0, c0
+    if r < 0 or r >= rows or c < 0 or c >= cols or not trav[r, c]:
+        return False
+    ix = 0
+    iy = 0
+    while ix < nx or iy < ny:
+        t = (1 + 2 * ix) * ny - (1 + 2 * iy) * nx
+        if t == 0:
+            ca = c + sx
+            rb = r + sy
+            if ca < 0 or ca >= cols or not trav[r, ca]:
+                return False
+            if rb < 0 or rb >= rows or not trav[rb, c]:
+                return False
+            r = rb
+            c = ca
+            ix += 1
+            iy += 1
+        elif t < 0:
+            c += sx
+            ix += 1
+        else:
+            r += sy
+            iy += 1
+        if r < 0 or r >= rows or c < 0 or c >= cols or not trav[r, c]:
+            return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _simplify(path: np.ndarray, trav: np.ndarray) -> np.ndarray:
+    k = path.shape[0]
+    keep = np.empty(k, dtype=np.int64)
+    keep[0] = 0
+    m = 1
+    i = 0
+    while i < k - 1:
+        j = i + 1
+        while j + 1 < k and _segment_clear(
+            trav, path[i, 0], path[i, 1], path[j + 1, 0], path[j + 1, 1]
+        ):
+            j += 1
+        keep[m] = j
+        m += 1
+        i = j
+    out = np.empty((m, 2), dtype=np.int64)
+    for q in range(m):
+        out[q, 0] = path[keep[q], 0]
+        out[q, 1] = path[keep[q], 1]
+    return out
+
+
+def segment_clear(traversable: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """True when the straight segment between the centres of cells ``a`` and ``b``
+    (``(row, col)``) touches only traversable cells (exact supercover, vertices included)."""
+    trav = np.ascontiguousarray(traversable, dtype=np.bool_)
+    return bool(_segment_clear(trav, int(a[0]), int(a[1]), int(b[0]), int(b[1])))
+
+
+def simplify(path_rc: np.ndarray, traversable: np.ndarray) -> np.ndarray:
+    """Waypoint cells ``(m, 2)`` int64 from a cell path ``(k, 2)`` ``[row, col]``.
+
+    Greedy string pulling: from each kept cell, skip ahead to the farthest path cell whose
+    straight segment (between cell centres) touches only traversable cells, by the exact
+    supercover check of :func:`segment_clear`. The first and last cells are always kept.
+    """
+    path = np.ascontiguousarray(path_rc, dtype=np.int64).reshape(-1, 2)
+    if path.shape[0] <= 2:
+        return path.copy()
+    return _simplify(path, np.ascontiguousarray(traversable, dtype=np.bool_))
+
+
+# --------------------------------------------------------------------------- plan
+
+
+@dataclass(frozen=True, eq=False)
+class Path:
+    """A planned path in one grid's frame."""
+
+    waypoints_xy: np.ndarray
+    """``(m, 2)`` metres ``[x, y]``, grid frame, cell centres; the first is the start cell's
+    centre, the last the goal cell's; straight segments between them touch only traversable
+    cells (except the hop off a non-traversable start)."""
+    cells: np.ndarray
+    """``(k, 2)`` int64 ``[row, col]``: the full cell path, start cell to goal cell. When the
+    start cell was not traversable, ``cells[0]`` is the start cell and ``cells[1]`` the
+    traversable cell it was snapped to (a straight hop of up to :data:`START_SNAP_M`)."""
+    length_m: float
+    """Dijkstra distance of the goal cell times the resolution, metres (includes the hop)."""
+    goal_rc: tuple[int, int]
+    """The goal cell actually reached (within the goal tolerance of the asked goal)."""
+
+
+def _path_to(
+    grid: OccupancyGrid,
+    dist: np.ndarray,
+    trav: np.ndarray,
+    start_rc: tuple[int, int],
+    goal_xy: tuple[float, float],
+    config: NavigationConfig,
+) -> Path | None:
+    goal_cell = grid.frame.xy_to_cell(np.asarray(goal_xy, dtype=float))[0]
+    goal_rc = nearest_reachable(
+        dist, (int(goal_cell[0]), int(goal_cell[1])), config.goal_tolerance_m / grid.resolution
+    )
+    if goal_rc is None:
+        return None
+    cells = extract_path(dist, goal_rc)
+    if (int(cells[0, 0]), int(cells[0, 1])) != start_rc:
+        cells = np.vstack([np.asarray([start_rc], dtype=np.int64), cells])
+    waypoints = simplify(cells, trav)
+    return Path(
+        waypoints_xy=grid.frame.cell_to_xy(waypoints),
+        cells=cells,
+        length_m=float(dist[goal_rc]) * grid.resolution,
+        goal_rc=goal_rc,
+    )
+
+
+def _field(
+    grid: OccupancyGrid,
+    start_xy: tuple[float, float],
+    robot_radius_m: float,
+    config: NavigationConfig,
+    traversable: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    if traversable is None:
+        trav = traversable_mask(grid.tristate(), grid.resolution, robot_radius_m, config)
+    else:
+        trav = np.ascontiguousarray(traversable, dtype=np.bool_)
+        if trav.shape != grid.shape:
+            raise ValueError(f"traversable shape {trav.shape} does not match grid {grid.shape}")
+    sc = grid.frame.xy_to_cell(np.asarray(start_xy, dtype=float))[0]
+    start_rc = (int(sc[0]), int(sc[1]))
+    dist = distance_field(trav, start_rc, snap_radius_cells=START_SNAP_M / grid.resolution)
+    return trav, dist, start_rc
+
+
+def plan(
+    grid: OccupancyGrid,
+    start_xy: tuple[float, float],
+    goal_xy: tuple[float, float],
+    robot_radius_m: float,
+    config: NavigationConfig,
+    traversable: np.ndarray | None = None,
+) -> Path | None:
+    """The shortest collision-free path from ``start_xy`` to ``goal_xy`` (metres, grid frame).
+
+    Uses ``traversable`` (bool, the grid's shape) if given, else
+    :func:`traversable_mask` of the grid's tri-state for a disc of ``robot_radius_m``.
+    The goal cell reached is the reachable cell nearest to the goal within
+    ``config.goal_tolerance_m``. ``None`` when no such cell is reachable.
+    """
+    trav, dist, start_rc = _field(grid, start_xy, robot_radius_m, config, traversable)
+    return _path_to(grid, dist, trav, start_rc, goal_xy, config)
+
+
+def plan_many(
+    grid: OccupancyGrid,
+    start_xy: tuple[float, float],
+    goals_xy: list[tuple[float, float]],
+    robot_radius_m: float,
+    config: NavigationConfig,
+) -> list[Path | None]:
+    """:func:`plan` to each of ``goals_xy`` from one start, sharing one mask and one field.
+
+    Returns one entry per goal, in order (``None`` where unreachable); used for the
+    predicted edges ``Edge-`` of all children at once (Table 1) and by the SF baseline.
+    """
+    trav, dist, start_rc = _field(grid, start_xy, robot_radius_m, config, None)
+    return [_path_to(grid, dist, trav, start_rc, g, config) for g in goals_xy]

@@ -1,0 +1,494 @@
+"""Tests of explore_slam.navigation: references, invariants over exact paths, known answers."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import shapely
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from explore_slam.config import NavigationConfig
+from explore_slam.grid import FREE, OCCUPIED, UNKNOWN, GridFrame, OccupancyGrid
+from explore_slam.navigation import (
+    START_SNAP_M,
+    Path,
+    distance_field,
+    extract_path,
+    nearest_reachable,
+    plan,
+    plan_many,
+    segment_clear,
+    simplify,
+    traversable_mask,
+)
+
+SQ2 = math.sqrt(2.0)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def reference_field(trav: np.ndarray, start: tuple[int, int]) -> np.ndarray:
+    """scipy csgraph Dijkstra on the same 8-connected graph (no corner cutting), in cells."""
+    rows, cols = trav.shape
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    src: list[np.ndarray] = []
+    dst: list[np.ndarray] = []
+    w: list[np.ndarray] = []
+
+    def add(a: np.ndarray, b: np.ndarray, ok: np.ndarray, cost: float) -> None:
+        src.append(a[ok])
+        dst.append(b[ok])
+        w.append(np.full(int(ok.sum()), cost))
+
+    t = trav
+    add(idx[:, :-1], idx[:, 1:], t[:, :-1] & t[:, 1:], 1.0)
+    add(idx[:-1, :], idx[1:, :], t[:-1, :] & t[1:, :], 1.0)
+    # down-right: (r, c) -> (r+1, c+1) needs (r+1, c) and (r, c+1)
+    add(idx[:-1, :-1], idx[1:, 1:], t[:-1, :-1] & t[1:, 1:] & t[1:, :-1] & t[:-1, 1:], SQ2)
+    # down-left: (r, c) -> (r+1, c-1) needs (r+1, c) and (r, c-1)
+    add(idx[:-1, 1:], idx[1:, :-1], t[:-1, 1:] & t[1:, :-1] & t[1:, 1:] & t[:-1, :-1], SQ2)
+    g = coo_matrix(
+        (np.concatenate(w), (np.concatenate(src), np.concatenate(dst))),
+        shape=(rows * cols, rows * cols),
+    ).tocsr()
+    d = dijkstra(g, directed=False, indices=idx[start])
+    out = np.asarray(d, dtype=float).reshape(rows, cols)
+    if not trav[start]:
+        out[:] = np.inf
+    return out
+
+
+def assert_same_field(a: np.ndarray, b: np.ndarray) -> None:
+    assert a.shape == b.shape
+    np.testing.assert_array_equal(np.isinf(a), np.isinf(b))
+    fin = np.isfinite(a)
+    np.testing.assert_allclose(a[fin], b[fin], rtol=1e-12, atol=1e-12)
+
+
+def segment_cells_shapely(a: tuple[int, int], b: tuple[int, int], shape: tuple[int, int]):
+    """Cells ``(row, col)`` whose closed square touches the segment between cell centres."""
+    line = shapely.LineString([(a[1] + 0.5, a[0] + 0.5), (b[1] + 0.5, b[0] + 0.5)])
+    r0, r1 = min(a[0], b[0]) - 1, max(a[0], b[0]) + 1
+    c0, c1 = min(a[1], b[1]) - 1, max(a[1], b[1]) + 1
+    rr, cc = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
+    rr, cc = rr.ravel(), cc.ravel()
+    boxes = shapely.box(cc, rr, cc + 1, rr + 1)
+    hit = shapely.intersects(boxes, line)
+    return list(zip(rr[hit].tolist(), cc[hit].tolist(), strict=True))
+
+
+def segment_clear_ref(trav: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -> bool:
+    rows, cols = trav.shape
+    for r, c in segment_cells_shapely(a, b, trav.shape):
+        if not (0 <= r < rows and 0 <= c < cols) or not trav[r, c]:
+            return False
+    return True
+
+
+def random_tristate(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    rows, cols = shape
+    tri = np.full(shape, FREE, dtype=np.int8)
+    for value, count in ((OCCUPIED, 8), (UNKNOWN, 3)):
+        for _ in range(count):
+            r, c = rng.integers(0, rows), rng.integers(0, cols)
+            h, w = rng.integers(1, max(2, rows // 4)), rng.integers(1, max(2, cols // 4))
+            tri[r : r + h, c : c + w] = value
+    tri[rng.random(shape) < 0.02] = OCCUPIED
+    return tri
+
+
+def grid_of(tri: np.ndarray, resolution: float, origin=(-1.3, 2.7)) -> OccupancyGrid:
+    logodds = np.where(tri == OCCUPIED, 2.0, np.where(tri == FREE, -2.0, 0.0)).astype(np.float32)
+    grid = OccupancyGrid(logodds, GridFrame(resolution, origin, tri.shape))
+    assert np.array_equal(grid.tristate(), tri)
+    return grid
+
+
+def centre(grid: OccupancyGrid, rc) -> tuple[float, float]:
+    xy = grid.frame.cell_to_xy(np.asarray(rc))[0]
+    return float(xy[0]), float(xy[1])
+
+
+def check_path(path: Path, trav: np.ndarray, grid: OccupancyGrid, start, goal, field) -> None:
+    """The invariants every returned path obeys (start on a traversable cell)."""
+    cells = path.cells
+    assert cells.ndim == 2 and cells.shape[1] == 2
+    assert tuple(cells[0]) == tuple(start)
+    assert tuple(cells[-1]) == tuple(goal) == path.goal_rc
+    assert trav[cells[:, 0], cells[:, 1]].all()
+    steps = np.diff(cells, axis=0)
+    if len(steps):
+        assert (np.abs(steps).max(axis=1) == 1).all()
+    length = 0.0
+    for (r, c), (dr, dc) in zip(cells[:-1], steps, strict=True):
+        if dr != 0 and dc != 0:  # no corner cutting
+            assert trav[r + dr, c] and trav[r, c + dc]
+            length += SQ2
+        else:
+            length += 1.0
+    assert length == pytest.approx(field[tuple(goal)], rel=1e-12, abs=1e-12)
+    assert path.length_m == pytest.approx(length * grid.resolution, rel=1e-12, abs=1e-12)
+    # waypoints: cell centres of a subsequence of cells, each segment on traversable cells
+    wp_rc = grid.frame.xy_to_cell(path.waypoints_xy)
+    np.testing.assert_allclose(grid.frame.cell_to_xy(wp_rc), path.waypoints_xy)
+    assert tuple(wp_rc[0]) == tuple(start) and tuple(wp_rc[-1]) == tuple(goal)
+    pos = [int(np.flatnonzero((cells == w).all(axis=1))[0]) for w in wp_rc]
+    assert pos == sorted(pos)
+    for a, b in itertools.pairwise(wp_rc):
+        assert segment_clear_ref(trav, tuple(a), tuple(b))
+
+
+# --------------------------------------------------------------------------- distance field
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_distance_field_matches_scipy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    shape = (int(rng.integers(5, 40)), int(rng.integers(5, 40)))
+    trav = rng.random(shape) >= rng.choice([0.0, 0.2, 0.35, 0.45])
+    start = (int(rng.integers(shape[0])), int(rng.integers(shape[1])))
+    trav[start] = True
+    assert_same_field(distance_field(trav, start), reference_field(trav, start))
+
+
+def test_distance_field_open_grid_is_octile() -> None:
+    trav = np.ones((30, 50), dtype=bool)
+    d = distance_field(trav, (7, 11))
+    rr, cc = np.mgrid[0:30, 0:50]
+    dr, dc = np.abs(rr - 7), np.abs(cc - 11)
+    np.testing.assert_allclose(d, np.maximum(dr, dc) + (SQ2 - 1) * np.minimum(dr, dc), rtol=1e-12)
+
+
+def test_distance_field_no_corner_cutting() -> None:
+    trav = np.ones((2, 2), dtype=bool)
+    assert distance_field(trav, (0, 0))[1, 1] == pytest.approx(SQ2)
+    trav[0, 1] = False  # one blocked side cell closes the diagonal: around the corner
+    assert distance_field(trav, (0, 0))[1, 1] == pytest.approx(2.0)
+    trav[1, 0] = False  # both blocked: unreachable
+    assert np.isinf(distance_field(trav, (0, 0))[1, 1])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_distance_field_max_cost(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    trav = rng.random((30, 30)) >= 0.25
+    trav[15, 15] = True
+    ref = reference_field(trav, (15, 15))
+    for max_cost in (0.0, 1.0, 3.5, 7.9):
+        d = distance_field(trav, (15, 15), max_cost_cells=max_cost)
+        assert_same_field(d, np.where(ref <= max_cost, ref, np.inf))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_distance_field_snaps_blocked_start(seed: int) -> None:
+    rng = np.random.default_rng(200 + seed)
+    trav = rng.random((25, 25)) >= 0.3
+    trav[8:15, 8:15] = False
+    start = (int(rng.integers(8, 15)), int(rng.integers(8, 15)))
+    # brute force: nearest traversable cell centre (first in row-major order on ties)
+    rr, cc = np.nonzero(trav)
+    d2 = (rr - start[0]) ** 2 + (cc - start[1]) ** 2
+    i = int(np.argmin(d2))
+    snapped, hop = (int(rr[i]), int(cc[i])), math.sqrt(d2[i])
+    d = distance_field(trav, start, snap_radius_cells=10.0)
+    assert np.isinf(d[start])
+    assert d[snapped] == pytest.approx(hop)
+    assert_same_field(d, reference_field(trav, snapped) + hop)
+    # nothing traversable within the snap radius: all inf
+    assert np.isinf(distance_field(trav, start, snap_radius_cells=hop - 0.01)).all()
+
+
+def test_distance_field_start_outside_grid() -> None:
+    trav = np.ones((10, 10), dtype=bool)
+    d = distance_field(trav, (-2, 3), snap_radius_cells=5.0)
+    assert d[0, 3] == pytest.approx(2.0)
+    assert np.isinf(distance_field(trav, (-20, 3), snap_radius_cells=5.0)).all()
+
+
+# --------------------------------------------------------------------------- traversable mask
+
+
+def brute_force_mask(
+    tri: np.ndarray, res: float, radius: float, cfg: NavigationConfig
+) -> np.ndarray:
+    rows, cols = tri.shape
+    occ = np.argwhere(tri == OCCUPIED)
+    unk = np.argwhere(tri == UNKNOWN)
+    out = np.zeros(tri.shape, dtype=bool)
+    for r, c in np.argwhere(tri == FREE):
+        d_occ = np.sqrt(((occ - (r, c)) ** 2).sum(axis=1)).min() if len(occ) else np.inf
+        d_unk = np.sqrt(((unk - (r, c)) ** 2).sum(axis=1)).min() if len(unk) else np.inf
+        d_out = min(r + 1, rows - r, c + 1, cols - c)  # nearest cell outside the grid
+        d_unk = min(d_unk, d_out)
+        # metres from the centre to the cell, conservative by half a cell
+        ok_occ = (d_occ - 0.5) * res >= radius + cfg.clearance_margin_m - 1e-9
+        ok_unk = (d_unk - 0.5) * res >= cfg.unknown_clearance_m - 1e-9
+        out[r, c] = ok_occ and ok_unk
+    return out
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_traversable_mask_brute_force(seed: int) -> None:
+    rng = np.random.default_rng(300 + seed)
+    tri = random_tristate(rng, (int(rng.integers(8, 30)), int(rng.integers(8, 30))))
+    res = float(rng.choice([0.05, 0.1, 0.25]))
+    radius = float(rng.choice([0.05, 0.1, 0.2, 0.3]))
+    cfg = NavigationConfig(
+        clearance_margin_m=float(rng.choice([0.0, 0.05, 0.1])),
+        unknown_clearance_m=float(rng.choice([0.0, 0.1, 0.2, 0.35])),
+    )
+    got = traversable_mask(tri, res, radius, cfg)
+    assert got.dtype == bool and got.shape == tri.shape
+    np.testing.assert_array_equal(got, brute_force_mask(tri, res, radius, cfg))
+
+
+def test_traversable_mask_radius_known_answer() -> None:
+    # res 0.1, radius 0.2 + margin 0.05: a cell needs 3 cells between centres to a wall.
+    tri = np.full((1, 12), FREE, dtype=np.int8)
+    tri[0, 0] = OCCUPIED
+    cfg = NavigationConfig(clearance_margin_m=0.05, unknown_clearance_m=0.0)
+    m = traversable_mask(tri, 0.1, 0.2, cfg)
+    np.testing.assert_array_equal(np.flatnonzero(m), np.arange(3, 12))
+    # unknown clearance 0.2 m: 2.5 cells between centres to the outside
+    cfg = NavigationConfig(clearance_margin_m=0.05, unknown_clearance_m=0.2)
+    tri = np.full((7, 7), FREE, dtype=np.int8)
+    m = traversable_mask(tri, 0.1, 0.01, cfg)
+    expect = np.zeros((7, 7), dtype=bool)
+    expect[2:5, 2:5] = True
+    np.testing.assert_array_equal(m, expect)
+
+
+# --------------------------------------------------------------------------- path pieces
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_segment_clear_matches_shapely(seed: int) -> None:
+    rng = np.random.default_rng(400 + seed)
+    trav = rng.random((20, 20)) >= 0.08
+    for _ in range(150):
+        a = (int(rng.integers(20)), int(rng.integers(20)))
+        b = (int(rng.integers(20)), int(rng.integers(20)))
+        assert segment_clear(trav, a, b) == segment_clear_ref(trav, a, b), (a, b)
+
+
+def test_segment_clear_through_vertex_checks_side_cells() -> None:
+    trav = np.ones((3, 3), dtype=bool)
+    assert segment_clear(trav, (0, 0), (2, 2))
+    trav[0, 1] = False  # touched only at the vertex (1, 1) of the diagonal
+    assert not segment_clear(trav, (0, 0), (2, 2))
+    assert not segment_clear(trav, (0, 0), (5, 5))  # leaves the grid
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_nearest_reachable_brute_force(seed: int) -> None:
+    rng = np.random.default_rng(500 + seed)
+    trav = rng.random((30, 30)) >= 0.4
+    start = (int(rng.integers(30)), int(rng.integers(30)))
+    trav[start] = True
+    dist = distance_field(trav, start)
+    for _ in range(20):
+        goal = (int(rng.integers(-3, 33)), int(rng.integers(-3, 33)))
+        radius = float(rng.choice([0.0, 1.0, 2.5, 6.0]))
+        best = None
+        for r, c in np.argwhere(np.isfinite(dist)):
+            d2 = (r - goal[0]) ** 2 + (c - goal[1]) ** 2
+            if d2 <= radius**2:
+                key = (d2, dist[r, c], r, c)
+                best = key if best is None or key < best else best
+        expect = None if best is None else (int(best[2]), int(best[3]))
+        assert nearest_reachable(dist, goal, radius) == expect
+
+
+def test_extract_path_rejects_unreachable_goal() -> None:
+    trav = np.ones((5, 5), dtype=bool)
+    trav[:, 2] = False
+    dist = distance_field(trav, (0, 0))
+    with pytest.raises(ValueError):
+        extract_path(dist, (0, 4))
+    with pytest.raises(ValueError):
+        extract_path(dist, (9, 9))
+    np.testing.assert_array_equal(extract_path(dist, (0, 0)), [[0, 0]])
+
+
+def test_simplify_open_and_around_obstacle() -> None:
+    trav = np.ones((20, 20), dtype=bool)
+    path = extract_path(distance_field(trav, (2, 3)), (17, 15))
+    np.testing.assert_array_equal(simplify(path, trav), [[2, 3], [17, 15]])
+    trav[5:15, 9] = False  # a wall between start and goal
+    path = extract_path(distance_field(trav, (10, 3)), (10, 15))
+    wp = simplify(path, trav)
+    assert len(wp) >= 3
+    assert tuple(wp[0]) == (10, 3) and tuple(wp[-1]) == (10, 15)
+    for a, b in itertools.pairwise(wp):
+        assert segment_clear_ref(trav, tuple(a), tuple(b))
+
+
+# --------------------------------------------------------------------------- plan
+
+
+@pytest.mark.parametrize("seed", range(16))
+def test_plan_random_grids_against_reference(seed: int) -> None:
+    rng = np.random.default_rng(600 + seed)
+    tri = random_tristate(rng, (int(rng.integers(15, 45)), int(rng.integers(15, 45))))
+    grid = grid_of(tri, 0.1)
+    cfg = NavigationConfig(clearance_margin_m=0.0, unknown_clearance_m=0.0, goal_tolerance_m=0.0)
+    radius = 0.1
+    trav = traversable_mask(tri, grid.resolution, radius, cfg)
+    cells = np.argwhere(trav)
+    if len(cells) < 2:
+        pytest.skip("no traversable cells in this draw")
+    for _ in range(6):
+        start = tuple(int(v) for v in cells[rng.integers(len(cells))])
+        goal = tuple(int(v) for v in cells[rng.integers(len(cells))])
+        ref = reference_field(trav, start)
+        assert_same_field(distance_field(trav, start), ref)
+        path = plan(grid, centre(grid, start), centre(grid, goal), radius, cfg)
+        assert (path is None) == bool(np.isinf(ref[goal]))
+        if path is not None:
+            check_path(path, trav, grid, start, goal, ref)
+        # the same with the mask passed in
+        again = plan(grid, centre(grid, start), centre(grid, goal), radius, cfg, traversable=trav)
+        assert (again is None) == (path is None)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_plan_goal_tolerance(seed: int) -> None:
+    rng = np.random.default_rng(700 + seed)
+    tri = random_tristate(rng, (30, 30))
+    grid = grid_of(tri, 0.1)
+    cfg = NavigationConfig(clearance_margin_m=0.0, unknown_clearance_m=0.0, goal_tolerance_m=0.45)
+    trav = traversable_mask(tri, grid.resolution, 0.1, cfg)
+    cells = np.argwhere(trav)
+    if len(cells) == 0:
+        pytest.skip("no traversable cells in this draw")
+    start = tuple(int(v) for v in cells[rng.integers(len(cells))])
+    ref = reference_field(trav, start)
+    goals = [(int(rng.integers(30)), int(rng.integers(30))) for _ in range(12)]
+    paths = plan_many(grid, centre(grid, start), [centre(grid, g) for g in goals], 0.1, cfg)
+    assert len(paths) == len(goals)
+    for goal, path in zip(goals, paths, strict=True):
+        cand = [
+            ((r - goal[0]) ** 2 + (c - goal[1]) ** 2, ref[r, c], r, c)
+            for r, c in np.argwhere(np.isfinite(ref))
+            if (r - goal[0]) ** 2 + (c - goal[1]) ** 2 <= 4.5**2
+        ]
+        if not cand:
+            assert path is None
+            continue
+        expect = min(cand)
+        assert path is not None
+        assert path.goal_rc == (int(expect[2]), int(expect[3]))
+        check_path(path, trav, grid, start, path.goal_rc, ref)
+        single = plan(grid, centre(grid, start), centre(grid, goal), 0.1, cfg)
+        assert single is not None
+        np.testing.assert_array_equal(single.cells, path.cells)
+        np.testing.assert_array_equal(single.waypoints_xy, path.waypoints_xy)
+        assert single.length_m == path.length_m
+
+
+def _corridor_world(rows: int, cols: int) -> np.ndarray:
+    return np.full((rows, cols), OCCUPIED, dtype=np.int8)
+
+
+# res 0.1 m, radius 0.2 m + margin 0.05 m: a centre needs 3 cells (0.3 m) to the nearest
+# wall centre, so a corridor 5 free cells wide has exactly one traversable lane.
+RES = 0.1
+RADIUS = 0.2
+CFG = NavigationConfig(clearance_margin_m=0.05, unknown_clearance_m=0.0, goal_tolerance_m=0.0)
+
+
+def test_known_answer_straight_corridor() -> None:
+    tri = _corridor_world(11, 40)
+    tri[2:9, 1:39] = FREE  # 7 free rows: lanes on rows 4, 5, 6
+    grid = grid_of(tri, RES, origin=(0.0, 0.0))
+    path = plan(grid, centre(grid, (5, 4)), centre(grid, (5, 35)), RADIUS, CFG)
+    assert path is not None
+    assert path.length_m == pytest.approx(31 * RES)
+    np.testing.assert_allclose(path.waypoints_xy, [[0.45, 0.55], [3.55, 0.55]])
+    trav = traversable_mask(tri, RES, RADIUS, CFG)
+    np.testing.assert_array_equal(np.flatnonzero(trav.any(axis=1)), [4, 5, 6])
+    np.testing.assert_array_equal(np.flatnonzero(trav.any(axis=0)), np.arange(3, 37))
+    assert plan(grid, centre(grid, (5, 4)), centre(grid, (5, 37)), RADIUS, CFG) is None
+
+
+def test_known_answer_l_corridor() -> None:
+    tri = _corridor_world(40, 40)
+    tri[1:6, 1:30] = FREE  # horizontal leg, lane on row 3
+    tri[1:36, 25:30] = FREE  # vertical leg, lane on column 27
+    grid = grid_of(tri, RES, origin=(0.0, 0.0))
+    start, goal = (3, 4), (32, 27)
+    path = plan(grid, centre(grid, start), centre(grid, goal), RADIUS, CFG)
+    assert path is not None
+    # one-cell lane: no diagonal shortcut at the corner (it would cut the blocked corner)
+    assert path.length_m == pytest.approx(((27 - 4) + (32 - 3)) * RES)
+    np.testing.assert_array_equal(
+        grid.frame.xy_to_cell(path.waypoints_xy), [[3, 4], [3, 27], [32, 27]]
+    )
+
+
+@pytest.mark.parametrize(("gap", "reachable"), [(3, False), (4, False), (5, True), (7, True)])
+def test_known_answer_wall_with_gap(gap: int, reachable: bool) -> None:
+    tri = np.full((30, 30), FREE, dtype=np.int8)
+    tri[[0, -1], :] = OCCUPIED
+    tri[:, [0, -1]] = OCCUPIED
+    tri[15, :] = OCCUPIED
+    tri[15, 10 : 10 + gap] = FREE  # a gap of `gap` cells = gap * 0.1 m; the robot needs 0.5 m
+    grid = grid_of(tri, RES)
+    path = plan(grid, centre(grid, (7, 15)), centre(grid, (23, 15)), RADIUS, CFG)
+    assert (path is not None) == reachable
+    if path is not None:
+        crossing = path.cells[path.cells[:, 0] == 15]
+        assert ((crossing[:, 1] >= 12) & (crossing[:, 1] <= 10 + gap - 3)).all()
+        check_path(
+            path,
+            traversable_mask(tri, RES, RADIUS, CFG),
+            grid,
+            (7, 15),
+            (23, 15),
+            reference_field(traversable_mask(tri, RES, RADIUS, CFG), (7, 15)),
+        )
+
+
+def test_start_next_to_wall() -> None:
+    tri = np.full((30, 30), FREE, dtype=np.int8)
+    tri[[0, -1], :] = OCCUPIED
+    tri[:, [0, -1]] = OCCUPIED
+    grid = grid_of(tri, RES)
+    trav = traversable_mask(tri, RES, RADIUS, CFG)
+    start = (1, 10)  # touching the wall: within the robot radius, not traversable
+    assert not trav[start]
+    path = plan(grid, centre(grid, start), centre(grid, (20, 20)), RADIUS, CFG)
+    assert path is not None
+    assert tuple(path.cells[0]) == start
+    assert tuple(path.cells[1]) == (3, 10)  # the nearest traversable cell, 2 cells away
+    np.testing.assert_allclose(path.waypoints_xy[0], centre(grid, start))
+    ref = reference_field(trav, (3, 10))
+    assert path.length_m == pytest.approx((2.0 + ref[20, 20]) * RES)
+    rest = Path(path.waypoints_xy[1:], path.cells[1:], path.length_m - 2 * RES, path.goal_rc)
+    check_path(rest, trav, grid, (3, 10), (20, 20), ref)
+
+
+def test_start_buried_gives_none() -> None:
+    # the nearest traversable cell is 1.3 m away (> START_SNAP_M) from the band's middle
+    assert START_SNAP_M == 1.0
+    tri = np.full((80, 80), FREE, dtype=np.int8)
+    tri[30:50, :] = OCCUPIED  # a 2 m thick band; the start lies in its middle
+    grid = grid_of(tri, 0.1)
+    cfg = NavigationConfig(goal_tolerance_m=0.0)
+    assert plan(grid, centre(grid, (40, 40)), centre(grid, (5, 40)), RADIUS, cfg) is None
+    assert plan(grid, centre(grid, (32, 40)), centre(grid, (5, 40)), RADIUS, cfg) is not None
+
+
+def test_start_equals_goal() -> None:
+    tri = np.full((20, 20), FREE, dtype=np.int8)
+    grid = grid_of(tri, 0.1)
+    path = plan(grid, centre(grid, (10, 10)), centre(grid, (10, 10)), 0.1, NavigationConfig())
+    assert path is not None
+    assert path.length_m == 0.0
+    np.testing.assert_array_equal(path.cells, [[10, 10]])
+    assert path.waypoints_xy.shape == (1, 2)
