@@ -36,7 +36,9 @@ class GridFrame:
     """``(rows, cols)``."""
 
     @classmethod
-    def around(cls, center: tuple[float, float], half_size_m: float, resolution: float) -> GridFrame:
+    def around(
+        cls, center: tuple[float, float], half_size_m: float, resolution: float
+    ) -> GridFrame:
         """A square frame of side ``2 * half_size_m`` centred on ``center`` (cells aligned to 0)."""
         n = int(math.ceil(half_size_m / resolution))
         cx = math.floor(center[0] / resolution)
@@ -62,7 +64,10 @@ class GridFrame:
         """Boolean ``(N,)``: which cells ``(N, 2)`` lie inside the grid."""
         rc = np.asarray(rc).reshape(-1, 2)
         return (
-            (rc[:, 0] >= 0) & (rc[:, 0] < self.shape[0]) & (rc[:, 1] >= 0) & (rc[:, 1] < self.shape[1])
+            (rc[:, 0] >= 0)
+            & (rc[:, 0] < self.shape[0])
+            & (rc[:, 1] >= 0)
+            & (rc[:, 1] < self.shape[1])
         )
 
     @property
@@ -130,6 +135,7 @@ class OccupancyGrid:
         angles: np.ndarray,
         ranges: np.ndarray,
         hits: np.ndarray,
+        hit_extension_m: float = 0.0,
     ) -> None:
         """Integrate one scan taken at ``pose`` (the sensor's pose in this grid's frame).
 
@@ -138,6 +144,11 @@ class OccupancyGrid:
         cell where a hit beam ends gets ``l_occ`` (taking precedence over free in the same
         scan), and a beam without a hit frees cells up to its range and marks nothing past it.
         Each cell is updated at most once per scan.
+
+        With ``hit_extension_m > 0`` a hit beam frees the cells before the cell of its
+        measured range and marks occupied the cell ``hit_extension_m`` further along (at most
+        0.49 of a cell): a return from a surface on a cell boundary then marks the obstacle
+        cell behind the boundary, and no cell at or past the measured range is ever freed.
         """
         c = self.config
         _integrate(
@@ -155,6 +166,7 @@ class OccupancyGrid:
             c.l_occ,
             c.l_min,
             c.l_max,
+            float(hit_extension_m),
         )
 
 
@@ -183,6 +195,7 @@ def _integrate(
     l_occ: float,
     l_min: float,
     l_max: float,
+    hit_ext: float = 0.0,
 ) -> None:
     rows, cols = logodds.shape
     n = angles.shape[0]
@@ -193,7 +206,9 @@ def _integrate(
             max_r = ranges[i]
     gx = (sx - ox) / res
     gy = (sy - oy) / res
-    reach = max_r / res + 2.0
+    # Less than half a cell, so the occupied mark never skips past a wall's first cell.
+    ext = min(hit_ext, 0.49 * res)
+    reach = (max_r + ext) / res + 2.0
     r0 = max(0, int(math.floor(gy - reach)))
     r1 = min(rows, int(math.floor(gy + reach)) + 1)
     c0 = max(0, int(math.floor(gx - reach)))
@@ -206,7 +221,14 @@ def _integrate(
         rng = ranges[i]
         ex = gx + math.cos(a) * rng / res
         ey = gy + math.sin(a) * rng / res
-        _trace(marks, r0, c0, gx, gy, ex, ey, hits[i])
+        if hits[i] and ext > 0.0:
+            # Free strictly before the measured end's cell, occupied a little beyond it.
+            _trace(marks, r0, c0, gx, gy, ex, ey, np.uint8(0))
+            px = gx + math.cos(a) * (rng + ext) / res
+            py = gy + math.sin(a) * (rng + ext) / res
+            _mark(marks, r0, c0, int(math.floor(py)), int(math.floor(px)), np.uint8(2))
+        else:
+            _trace(marks, r0, c0, gx, gy, ex, ey, np.uint8(2) if hits[i] else np.uint8(1))
     for rr in range(r1 - r0):
         for cc in range(c1 - c0):
             m = marks[rr, cc]
@@ -231,9 +253,20 @@ def _mark(marks: np.ndarray, r0: int, c0: int, row: int, col: int, value: np.uin
 
 @numba.njit(cache=True, nogil=True)
 def _trace(
-    marks: np.ndarray, r0: int, c0: int, x0: float, y0: float, x1: float, y1: float, hit: bool
+    marks: np.ndarray,
+    r0: int,
+    c0: int,
+    x0: float,
+    y0: float,
+    x1: float,
+    y1: float,
+    end_value: np.uint8,
 ) -> None:
-    """Exact cell traversal (Amanatides & Woo) from (x0, y0) to (x1, y1) in cell units."""
+    """Exact cell traversal (Amanatides & Woo) from (x0, y0) to (x1, y1) in cell units.
+
+    Cells before the end cell are marked free; the end cell gets ``end_value``
+    (0 leaves it alone, 1 free, 2 occupied).
+    """
     col = int(math.floor(x0))
     row = int(math.floor(y0))
     end_col = int(math.floor(x1))
@@ -267,4 +300,4 @@ def _trace(
         else:
             t_my += t_dy
             row += step_r
-    _mark(marks, r0, c0, row, col, np.uint8(2) if hit else free)
+    _mark(marks, r0, c0, row, col, end_value)

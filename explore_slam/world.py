@@ -59,7 +59,7 @@ class World:
 
     @property
     def frame(self) -> GridFrame:
-        return GridFrame(self.resolution, self.origin, self.occupied.shape)  # type: ignore[arg-type]
+        return GridFrame(self.resolution, self.origin, self.occupied.shape)
 
     @property
     def free(self) -> np.ndarray:
@@ -76,15 +76,16 @@ class World:
 
     def clearance_m(self) -> np.ndarray:
         """Distance in metres from each cell centre to the nearest obstacle cell (0 inside one)."""
-        return ndimage.distance_transform_edt(self.free) * self.resolution  # type: ignore[no-any-return]
+        return ndimage.distance_transform_edt(self.free) * self.resolution
 
     def start_pose(self, index: int) -> tuple[float, float, float]:
         """The ``index``-th start, counting from 1 as the paper does."""
         if not self.starts:
             raise WorldError(f"world '{self.name}' has no starts; give --start-pose x,y,theta")
         if not 1 <= index <= len(self.starts):
+            n = len(self.starts)
             raise WorldError(
-                f"start {index} is out of range: world '{self.name}' has starts 1..{len(self.starts)}"
+                f"start {index} is out of range: world '{self.name}' has starts 1..{n}"
             )
         return self.starts[index - 1]
 
@@ -101,7 +102,7 @@ class World:
         if self.occupied[rc[0], rc[1]]:
             raise WorldError(f"start ({x:g}, {y:g}) is inside an obstacle")
         clearance = _clearance_at(self.occupied, rc, robot_radius_m / self.resolution + 1)
-        if clearance * self.resolution < robot_radius_m:
+        if clearance < robot_radius_m / self.resolution:
             raise WorldError(
                 f"start ({x:g}, {y:g}) has no room for the robot: nearest obstacle "
                 f"{clearance * self.resolution:.2f} m away, robot radius {robot_radius_m:g} m"
@@ -110,14 +111,16 @@ class World:
     def reachable_free(self, start_xy: tuple[float, float], robot_radius_m: float) -> np.ndarray:
         """Free cells the robot can reach from ``start_xy`` or touch with its body.
 
-        The robot's centre moves over cells with clearance of at least its radius; the
-        component holding the start, grown by the radius and kept to free cells, is the
-        space that coverage is measured on. Free space elsewhere is excluded (and counted
-        by :func:`explore_slam.metrics.coverage`).
+        The robot's centre moves over cells with clearance of at least its radius (distance
+        from the cell centre to the nearest obstacle cell's centre minus half a cell, as
+        :func:`explore_slam.navigation.traversable_mask` measures it; outside the map counts
+        as obstacle); the component holding the start, grown by the radius and kept to free
+        cells, is the space that coverage is measured on. Free space elsewhere is excluded
+        (and counted by :func:`explore_slam.metrics.coverage`).
         """
-        dist = ndimage.distance_transform_edt(self.free)
+        dist = ndimage.distance_transform_edt(np.pad(self.free, 1))[1:-1, 1:-1]
         r_cells = robot_radius_m / self.resolution
-        cspace = dist >= r_cells
+        cspace = dist - 0.5 >= r_cells
         labels, _ = ndimage.label(cspace, structure=np.ones((3, 3)))
         rc = self.frame.xy_to_cell(np.array([start_xy]))[0]
         lab = labels[rc[0], rc[1]]
@@ -125,11 +128,12 @@ class World:
             return np.zeros_like(self.occupied)
         centres = labels == lab
         grown = ndimage.distance_transform_edt(~centres) <= r_cells + 0.5
-        return grown & self.free  # type: ignore[no-any-return]
+        return grown & self.free
 
 
 def _clearance_at(occupied: np.ndarray, rc: np.ndarray, radius_cells: float) -> float:
-    """Distance in cells from cell ``rc`` to the nearest obstacle centre (capped at radius+1)."""
+    """Distance in cells from cell ``rc``'s centre to the nearest obstacle cell's centre minus
+    half a cell, or to the map's edge (capped at radius+1)."""
     r = int(math.ceil(radius_cells)) + 1
     r0, c0 = max(0, rc[0] - r), max(0, rc[1] - r)
     r1, c1 = min(occupied.shape[0], rc[0] + r + 1), min(occupied.shape[1], rc[1] + r + 1)
@@ -138,7 +142,7 @@ def _clearance_at(occupied: np.ndarray, rc: np.ndarray, radius_cells: float) -> 
     pad_top, pad_left = rc[0] - r < 0, rc[1] - r < 0
     pad_bottom, pad_right = rc[0] + r + 1 > occupied.shape[0], rc[1] + r + 1 > occupied.shape[1]
     rr, cc = np.nonzero(patch)
-    d = np.hypot(rr + r0 - rc[0], cc + c0 - rc[1]) if rr.size else np.array([np.inf])
+    d = np.hypot(rr + r0 - rc[0], cc + c0 - rc[1]) - 0.5 if rr.size else np.array([np.inf])
     best = float(d.min())
     edges = []
     if pad_top or pad_bottom or pad_left or pad_right:
@@ -201,6 +205,7 @@ def world_from_meta(meta: dict[str, Any], path: Path) -> World:
         not isinstance(origin, list | tuple)
         or len(origin) != 3
         or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in origin)
+        or not all(math.isfinite(float(v)) for v in origin)
     ):
         raise WorldError(f"world file {path}: origin must be [x, y, yaw], got {origin!r}")
     if abs(float(origin[2])) > 1e-9:
