@@ -42,13 +42,13 @@ class MotionConfig(_Section):
     """Radius of the robot's circular footprint in metres."""
     step_m: float = Field(0.25, gt=0.0, le=10.0)
     """Longest translation of one odometry reading in metres; longer moves are split."""
-    alpha1: float = Field(0.002, ge=0.0, le=1.0)
+    alpha1: float = Field(0.0003, ge=0.0, le=1.0)
     """Rotation noise from rotation, rad^2 of variance per rad^2 turned."""
-    alpha2: float = Field(0.0005, ge=0.0, le=1.0)
+    alpha2: float = Field(0.0001, ge=0.0, le=1.0)
     """Rotation noise from translation, rad^2 of variance per m^2 driven."""
-    alpha3: float = Field(0.005, ge=0.0, le=1.0)
+    alpha3: float = Field(0.002, ge=0.0, le=1.0)
     """Translation noise from translation, m^2 of variance per m^2 driven."""
-    alpha4: float = Field(0.0005, ge=0.0, le=1.0)
+    alpha4: float = Field(0.0001, ge=0.0, le=1.0)
     """Translation noise from rotation, m^2 of variance per rad^2 turned."""
     linear_speed_mps: float = Field(0.5, gt=0.0)
     """Driving speed in m/s, for the simulated-time timeline only."""
@@ -72,8 +72,8 @@ class GridConfig(_Section):
     known_threshold: float = Field(0.2, gt=0.0)
     """A cell is free below ``-known_threshold``, occupied above ``+known_threshold`` (log-odds)."""
     hit_extension_m: float = Field(0.05, ge=0.0)
-    """Hit endpoints are pushed this far along the beam before mapping, metres: a return from a
-    surface on a cell boundary then marks the obstacle cell, not the free cell in front of it."""
+    """A hit marks occupied the cell this far past the measured range, metres (cells up to the
+    range are freed): a return from a surface on a cell boundary then marks the obstacle cell."""
 
 
 class FrontierConfig(_Section):
@@ -105,7 +105,7 @@ class FrontierConfig(_Section):
 class NavigationConfig(_Section):
     """Shortest collision-free paths on the estimated maps."""
 
-    clearance_margin_m: float = Field(0.05, ge=0.0)
+    clearance_margin_m: float = Field(0.1, ge=0.0)
     """Extra clearance beyond the robot radius to occupied cells, metres."""
     unknown_clearance_m: float = Field(0.0, ge=0.0)
     """Clearance to unknown cells, metres (0 lets the robot drive up to the known boundary)."""
@@ -124,17 +124,21 @@ class SlamConfig(_Section):
     """Prior on the start pose: standard deviation in x and y, metres."""
     prior_sigma_theta_rad: float = Field(0.001, gt=0.0)
     """Prior on the start pose: standard deviation of the heading, radians."""
-    odom_sigma_xy_per_m: float = Field(0.05, gt=0.0)
-    """Odometry factor: x/y standard deviation per metre driven (plus a floor of 1 cm)."""
-    odom_sigma_theta_per_m: float = Field(0.03, gt=0.0)
+    odom_sigma_xy_per_m: float = Field(0.03, gt=0.0)
+    """Odometry factor: x/y standard deviation per metre driven (floored, below)."""
+    odom_sigma_theta_per_m: float = Field(0.015, gt=0.0)
     """Odometry factor: heading standard deviation per metre driven, radians (floor 0.01)."""
+    odom_sigma_xy_floor_m: float = Field(0.01, gt=0.0)
+    """Odometry factor: smallest x/y standard deviation, metres (a turn in place still has one)."""
+    odom_sigma_theta_floor_rad: float = Field(0.01, gt=0.0)
+    """Odometry factor: smallest heading standard deviation, radians."""
     loop_sigma_xy_m: float = Field(0.05, gt=0.0)
     """Loop factor: x/y standard deviation floor of a scan match, metres."""
     loop_sigma_theta_rad: float = Field(0.02, gt=0.0)
     """Loop factor: heading standard deviation floor of a scan match, radians."""
     huber_k: float = Field(1.345, gt=0.0)
     """Huber threshold of the robust loop noise model, in standard deviations."""
-    match_min_score: float = Field(0.5, ge=0.0, le=1.0)
+    match_min_score: float = Field(0.8, ge=0.0, le=1.0)
     """A scan match below this score (fraction of endpoints on the map's walls) adds no factor."""
     match_window_sigmas: float = Field(3.0, gt=0.0)
     """Half-width of the correlative search window in standard deviations of the pose prior."""
@@ -215,6 +219,8 @@ class RunConfig(_Section):
         # Exact odometry: the pose graph is told so, and loop factors cannot bend it.
         cfg.slam.odom_sigma_xy_per_m = EXACT_ODOMETRY_SIGMA
         cfg.slam.odom_sigma_theta_per_m = EXACT_ODOMETRY_SIGMA
+        cfg.slam.odom_sigma_xy_floor_m = EXACT_ODOMETRY_SIGMA
+        cfg.slam.odom_sigma_theta_floor_rad = EXACT_ODOMETRY_SIGMA
         return cfg
 
     def to_yaml(self) -> str:

@@ -12,6 +12,15 @@ import pytest
 from explore_slam.config import SlamConfig
 from explore_slam.slam.pose_graph import PoseGraph, floor_covariance
 
+
+def _cfg(**overrides: object) -> SlamConfig:
+    """The odometry noise these known answers were worked out for (0.05 m and 0.03 rad per
+    metre), independent of the package's current defaults."""
+    base: dict[str, object] = {"odom_sigma_xy_per_m": 0.05, "odom_sigma_theta_per_m": 0.03}
+    base.update(overrides)
+    return SlamConfig.model_validate(base)
+
+
 SIDE_STEPS = 4  # poses per side of the square
 STEP_M = 1.0  # metres per odometry leg
 
@@ -78,7 +87,7 @@ def test_square_loop_converges_to_truth(optimizer: str) -> None:
     truth = square_path(laps=1)  # 17 poses, 16 == 0
     rng = np.random.default_rng(3)
     legs = noisy_legs(truth, rng, sxy=0.03, sth=0.02)
-    g = build(SlamConfig(optimizer=optimizer), legs, [(0, 16, gtsam.Pose2())])
+    g = build(_cfg(optimizer=optimizer), legs, [(0, 16, gtsam.Pose2())])
     # Dead reckoning ends far from the start; the loop closure pulls every pose in.
     dead = gtsam.Pose2()
     for leg in legs:
@@ -99,8 +108,8 @@ def test_batch_and_isam2_agree() -> None:
     for j in range(16, 49, 4):  # every corner revisit: 9 loops
         i = j - 16
         loops.append((i, j, truth[i].between(truth[j])))
-    batch = build(SlamConfig(optimizer="batch"), legs, loops)
-    isam = build(SlamConfig(optimizer="isam2"), legs, loops)
+    batch = build(_cfg(optimizer="batch"), legs, loops)
+    isam = build(_cfg(optimizer="isam2"), legs, loops)
     assert batch.keys() == isam.keys() == list(range(49))
     for k in batch.keys():
         d = gtsam.Pose2.Logmap(batch.pose(k).between(isam.pose(k)))
@@ -117,9 +126,9 @@ def test_wrong_loop_closure_is_downweighted_by_huber() -> None:
     # One wrong closure: pose 30 claimed to be 2 m beside pose 10 where it really is.
     wrong = truth[10].between(truth[30]).compose(gtsam.Pose2(2.0, 0.0, 0.0))
     loops.append((10, 30, wrong))
-    robust = build(SlamConfig(), legs, loops)
-    plain = build(SlamConfig(huber_k=1e6), legs, loops)  # Huber with k = inf: Gaussian
-    clean = build(SlamConfig(), legs, loops[:-1])
+    robust = build(_cfg(), legs, loops)
+    plain = build(_cfg(huber_k=1e6), legs, loops)  # Huber with k = inf: Gaussian
+    clean = build(_cfg(), legs, loops[:-1])
     err_robust = max_error(robust, truth)
     err_plain = max_error(plain, truth)
     err_clean = max_error(clean, truth)
@@ -133,7 +142,7 @@ def test_wrong_loop_closure_is_downweighted_by_huber() -> None:
 def test_covariance_shrinks_after_loop_closure(optimizer: str) -> None:
     truth = square_path(laps=1)
     legs = noisy_legs(truth, np.random.default_rng(0), 0.02, 0.01)
-    g = build(SlamConfig(optimizer=optimizer), legs, [])
+    g = build(_cfg(optimizer=optimizer), legs, [])
     before = np.trace(g.covariance(16))
     g.add_loop(0, 16, gtsam.Pose2(), None)
     g.optimize()
@@ -147,7 +156,7 @@ def test_covariance_shrinks_after_loop_closure(optimizer: str) -> None:
 def test_between_is_the_composition() -> None:
     truth = square_path(laps=1)
     legs = noisy_legs(truth, np.random.default_rng(1), 0.05, 0.03)
-    g = build(SlamConfig(), legs, [(0, 16, gtsam.Pose2())])
+    g = build(_cfg(), legs, [(0, 16, gtsam.Pose2())])
     for i, j in [(0, 5), (3, 12), (16, 2), (7, 7)]:
         b = g.between(i, j)
         assert g.pose(i).compose(b).equals(g.pose(j), 1e-9)
@@ -155,7 +164,7 @@ def test_between_is_the_composition() -> None:
 
 
 def test_initial_estimate_is_dead_reckoning_before_optimize() -> None:
-    g = PoseGraph(SlamConfig())
+    g = PoseGraph(_cfg())
     g.add_prior(0, gtsam.Pose2(1.0, 2.0, 0.5))
     leg = gtsam.Pose2(1.0, 0.5, 0.3)
     g.add_odometry(0, 1, leg, 1.1)
@@ -172,7 +181,7 @@ def test_odometry_sigmas_scale_with_distance(
     optimizer: str, distance: float, sxy: float, sth: float
 ) -> None:
     # On a chain, the relative pose of consecutive keys has exactly the factor's covariance.
-    g = PoseGraph(SlamConfig(optimizer=optimizer))
+    g = PoseGraph(_cfg(optimizer=optimizer))
     g.add_prior(0, gtsam.Pose2())
     g.add_odometry(0, 1, gtsam.Pose2(1.0, 0.0, 0.2), 1.0)
     g.add_odometry(1, 2, gtsam.Pose2(distance, 0.0, 0.4), distance)
@@ -183,7 +192,7 @@ def test_odometry_sigmas_scale_with_distance(
 
 
 def test_loop_covariance_is_floored() -> None:
-    cfg = SlamConfig(loop_sigma_xy_m=0.05, loop_sigma_theta_rad=0.02)
+    cfg = _cfg(loop_sigma_xy_m=0.05, loop_sigma_theta_rad=0.02)
     floor = np.array([cfg.loop_sigma_xy_m, cfg.loop_sigma_xy_m, cfg.loop_sigma_theta_rad])
     tiny = np.diag([1e-8, 1e-8, 1e-9])
     out = floor_covariance(tiny, floor)
@@ -211,18 +220,18 @@ def test_loop_covariance_is_floored() -> None:
 
 
 def test_misuse_raises() -> None:
-    g = PoseGraph(SlamConfig())
+    g = PoseGraph(_cfg())
     with pytest.raises(KeyError):
         g.add_odometry(0, 1, gtsam.Pose2(), 1.0)
     with pytest.raises(KeyError):
         g.pose(0)
-    g2 = PoseGraph(SlamConfig())
+    g2 = PoseGraph(_cfg())
     g2.add_prior(0, gtsam.Pose2())
     g2.add_odometry(0, 1, gtsam.Pose2(1, 0, 0), 1.0)
     with pytest.raises(KeyError):
         g2.add_loop(0, 5, gtsam.Pose2(), None)
     # No prior: refuse instead of a singular system.
-    g3 = PoseGraph(SlamConfig())
+    g3 = PoseGraph(_cfg())
     g3._insert(0, gtsam.Pose2())  # only way in without a prior
     g3.add_odometry(0, 1, gtsam.Pose2(1, 0, 0), 1.0)
     with pytest.raises(ValueError, match="prior"):

@@ -33,11 +33,6 @@ from explore_slam.config import SlamConfig
 
 log = logging.getLogger(__name__)
 
-#: Floor of the odometry x/y standard deviation, metres: a zero-length leg (turn in place)
-#: still gets a well-conditioned factor (the SlamConfig docstring states it).
-ODOM_SIGMA_XY_FLOOR_M = 0.01
-#: Floor of the odometry heading standard deviation, radians (SlamConfig docstring).
-ODOM_SIGMA_THETA_FLOOR_RAD = 0.01
 #: ISAM2 relinearisation threshold (tangent-space step below which a variable is not
 #: relinearised), radians or metres.
 ISAM2_RELINEARIZE_THRESHOLD = 0.01
@@ -122,16 +117,17 @@ class PoseGraph:
         """Odometry factor ``i -> j``: ``measured`` is pose ``j`` in the frame of pose ``i``.
 
         Sigmas grow with the distance driven on the leg, ``distance_m`` (metres, >= 0):
-        ``max(1 cm, odom_sigma_xy_per_m * d)`` in x and y and
-        ``max(0.01 rad, odom_sigma_theta_per_m * d)`` in heading. If ``j`` is new its initial
-        estimate is ``estimate(i) * measured``. Raises ``KeyError`` if ``i`` is unknown.
+        ``max(odom_sigma_xy_floor_m, odom_sigma_xy_per_m * d)`` in x and y and
+        ``max(odom_sigma_theta_floor_rad, odom_sigma_theta_per_m * d)`` in heading. If
+        ``j`` is new its initial estimate is ``estimate(i) * measured``. Raises ``KeyError``
+        if ``i`` is unknown.
         """
         if i not in self._keys:
             raise KeyError(f"odometry from unknown key {i}: add a prior or odometry to it first")
         c = self.config
         d = max(0.0, float(distance_m))
-        s_xy = max(ODOM_SIGMA_XY_FLOOR_M, c.odom_sigma_xy_per_m * d)
-        s_th = max(ODOM_SIGMA_THETA_FLOOR_RAD, c.odom_sigma_theta_per_m * d)
+        s_xy = max(c.odom_sigma_xy_floor_m, c.odom_sigma_xy_per_m * d)
+        s_th = max(c.odom_sigma_theta_floor_rad, c.odom_sigma_theta_per_m * d)
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([s_xy, s_xy, s_th]))
         self._add_factor(gtsam.BetweenFactorPose2(i, j, measured, noise))
         if j not in self._keys:
