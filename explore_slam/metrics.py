@@ -1,0 +1,97 @@
+"""Pure metrics of a run: coverage, map accuracy, trajectory error, decision-time statistics.
+
+Together with the simulator these are the only readers of the ground truth.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import gtsam
+import numpy as np
+
+from explore_slam.grid import FREE, OCCUPIED, OccupancyGrid
+from explore_slam.sim.lidar import Scan
+from explore_slam.world import World
+
+
+class SeenMap:
+    """What the sensor has seen, in the world's own grid: every scan at its true pose."""
+
+    def __init__(self, world: World, reachable: np.ndarray):
+        self.grid = OccupancyGrid.empty(world.frame)
+        self.reachable = reachable
+        self.n_reachable = int(reachable.sum())
+
+    def add(self, true_pose: gtsam.Pose2, scan: Scan) -> None:
+        self.grid.integrate_scan(true_pose, scan.angles, scan.ranges, scan.hits)
+
+    def coverage(self) -> float:
+        """Known fraction of the free cells reachable from the start (0..1)."""
+        if self.n_reachable == 0:
+            return 0.0
+        return float((self.grid.known_mask() & self.reachable).sum()) / self.n_reachable
+
+
+def map_accuracy(estimated: np.ndarray, occupied_truth: np.ndarray) -> float:
+    """Fraction of the cells known in the estimated map that agree with the ground truth.
+
+    ``estimated`` is a tri-state grid (grid.UNKNOWN/FREE/OCCUPIED) aligned cell for cell
+    with the world (``occupied_truth``, True = obstacle); 1.0 when nothing is known.
+    """
+    if estimated.shape != occupied_truth.shape:
+        raise ValueError(f"shapes differ: {estimated.shape} vs {occupied_truth.shape}")
+    est_occ = estimated == OCCUPIED
+    est_free = estimated == FREE
+    known = est_occ | est_free
+    n = int(known.sum())
+    if n == 0:
+        return 1.0
+    agree = (est_occ & occupied_truth) | (est_free & ~occupied_truth)
+    return float(agree.sum()) / n
+
+
+def ate_rmse(estimated: Sequence[gtsam.Pose2], true: Sequence[gtsam.Pose2]) -> float:
+    """Absolute trajectory error (RMSE of positions, metres), start-aligned.
+
+    ``estimated`` poses are in the estimate frame (the start's); ``true`` in the world. Both
+    are expressed relative to their first pose, as a robot puts its map origin where it starts.
+    """
+    if len(estimated) != len(true):
+        raise ValueError("trajectories differ in length")
+    if not estimated:
+        return 0.0
+    e0_inv = estimated[0].inverse()
+    t0_inv = true[0].inverse()
+    sq = 0.0
+    for e, t in zip(estimated, true, strict=True):
+        ea = e0_inv.compose(e)
+        ta = t0_inv.compose(t)
+        sq += (ea.x() - ta.x()) ** 2 + (ea.y() - ta.y()) ** 2
+    return math.sqrt(sq / len(estimated))
+
+
+def time_stats(times_s: Sequence[float]) -> dict[str, float]:
+    """``min``, ``max``, ``mean``, ``median`` and ``p95`` of decision times, seconds."""
+    if not times_s:
+        return {"min": 0.0, "max": 0.0, "mean": 0.0, "median": 0.0, "p95": 0.0}
+    a = np.asarray(times_s, dtype=float)
+    return {
+        "min": float(a.min()),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+        "median": float(np.median(a)),
+        "p95": float(np.percentile(a, 95)),
+    }
+
+
+def quarter_ratio(times_s: Sequence[float]) -> float:
+    """Median of the last quarter of steps over the median of the first quarter (flatness)."""
+    n = len(times_s)
+    if n < 4:
+        return 1.0
+    q = n // 4
+    first = float(np.median(times_s[:q]))
+    last = float(np.median(times_s[-q:]))
+    return last / first if first > 0 else math.inf
