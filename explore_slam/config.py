@@ -111,6 +111,8 @@ class NavigationConfig(_Section):
     """Clearance to unknown cells, metres (0 lets the robot drive up to the known boundary)."""
     goal_tolerance_m: float = Field(1.0, ge=0.0)
     """A goal is reached at the nearest traversable cell within this distance, metres."""
+    fallback_goal_tolerance_m: float = Field(2.0, ge=0.0)
+    """If no traversable cell lies within ``goal_tolerance_m``: the nearest within this, metres."""
 
 
 class SlamConfig(_Section):

@@ -484,6 +484,34 @@ class Path:
     """The goal cell actually reached (within the goal tolerance of the asked goal)."""
 
 
+def reachable_goal(
+    dist: np.ndarray,
+    free: np.ndarray,
+    goal: tuple[int, int],
+    radius_cells: float,
+) -> tuple[int, int] | None:
+    """The reachable cell nearest to ``goal`` through known-free space, within ``radius_cells``.
+
+    Distances to the goal are measured over ``free`` cells (8-connected, no clearance), so a
+    goal seen through a door is approached through the door, never from behind its wall;
+    ties go to the smaller ``dist``. Falls back to :func:`nearest_reachable` (straight-line
+    distance) when the goal cell is not free.
+    """
+    rows, cols = free.shape
+    r, c = goal
+    if not (0 <= r < rows and 0 <= c < cols) or not free[r, c]:
+        return nearest_reachable(dist, goal, radius_cells)
+    to_goal = distance_field(free, goal, max_cost_cells=radius_cells, snap_radius_cells=0.0)
+    cand = np.isfinite(to_goal) & np.isfinite(dist)
+    if not cand.any():
+        return None
+    idx = np.flatnonzero(cand)
+    g = to_goal.ravel()[idx]
+    d = dist.ravel()[idx]
+    best = idx[np.lexsort((d, g))[0]]
+    return (int(best // cols), int(best % cols))
+
+
 def _path_to(
     grid: OccupancyGrid,
     dist: np.ndarray,
@@ -491,11 +519,18 @@ def _path_to(
     start_rc: tuple[int, int],
     goal_xy: tuple[float, float],
     config: NavigationConfig,
+    free: np.ndarray | None = None,
 ) -> Path | None:
     goal_cell = grid.frame.xy_to_cell(np.asarray(goal_xy, dtype=float))[0]
-    goal_rc = nearest_reachable(
-        dist, (int(goal_cell[0]), int(goal_cell[1])), config.goal_tolerance_m / grid.resolution
-    )
+    goal = (int(goal_cell[0]), int(goal_cell[1]))
+    if free is None:
+        free = grid.free_mask()
+    goal_rc = reachable_goal(dist, free, goal, config.goal_tolerance_m / grid.resolution)
+    if goal_rc is None and config.fallback_goal_tolerance_m > config.goal_tolerance_m:
+        # A frontier seen only at a slant may lie too far from traversable space; getting
+        # within the wider tolerance still reveals more of it.
+        radius = config.fallback_goal_tolerance_m / grid.resolution
+        goal_rc = reachable_goal(dist, free, goal, radius)
     if goal_rc is None:
         return None
     cells = extract_path(dist, goal_rc)
@@ -561,4 +596,5 @@ def plan_many(
     predicted edges ``Edge-`` of all children at once (Table 1) and by the SF baseline.
     """
     trav, dist, start_rc = _field(grid, start_xy, robot_radius_m, config, None)
-    return [_path_to(grid, dist, trav, start_rc, g, config) for g in goals_xy]
+    free = grid.free_mask()
+    return [_path_to(grid, dist, trav, start_rc, g, config, free) for g in goals_xy]

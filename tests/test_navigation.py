@@ -336,7 +336,12 @@ def test_plan_random_grids_against_reference(seed: int) -> None:
     rng = np.random.default_rng(600 + seed)
     tri = random_tristate(rng, (int(rng.integers(15, 45)), int(rng.integers(15, 45))))
     grid = grid_of(tri, 0.1)
-    cfg = NavigationConfig(clearance_margin_m=0.0, unknown_clearance_m=0.0, goal_tolerance_m=0.0)
+    cfg = NavigationConfig(
+        clearance_margin_m=0.0,
+        unknown_clearance_m=0.0,
+        goal_tolerance_m=0.0,
+        fallback_goal_tolerance_m=0.0,
+    )
     radius = 0.1
     trav = traversable_mask(tri, grid.resolution, radius, cfg)
     cells = np.argwhere(trav)
@@ -361,7 +366,12 @@ def test_plan_goal_tolerance(seed: int) -> None:
     rng = np.random.default_rng(700 + seed)
     tri = random_tristate(rng, (30, 30))
     grid = grid_of(tri, 0.1)
-    cfg = NavigationConfig(clearance_margin_m=0.0, unknown_clearance_m=0.0, goal_tolerance_m=0.45)
+    cfg = NavigationConfig(
+        clearance_margin_m=0.0,
+        unknown_clearance_m=0.0,
+        goal_tolerance_m=0.45,
+        fallback_goal_tolerance_m=0.0,
+    )
     trav = traversable_mask(tri, grid.resolution, 0.1, cfg)
     cells = np.argwhere(trav)
     if len(cells) == 0:
@@ -399,7 +409,12 @@ def _corridor_world(rows: int, cols: int) -> np.ndarray:
 # wall centre, so a corridor 5 free cells wide has exactly one traversable lane.
 RES = 0.1
 RADIUS = 0.2
-CFG = NavigationConfig(clearance_margin_m=0.05, unknown_clearance_m=0.0, goal_tolerance_m=0.0)
+CFG = NavigationConfig(
+    clearance_margin_m=0.05,
+    unknown_clearance_m=0.0,
+    goal_tolerance_m=0.0,
+    fallback_goal_tolerance_m=0.0,
+)
 
 
 def test_known_answer_straight_corridor() -> None:
@@ -479,7 +494,7 @@ def test_start_buried_gives_none() -> None:
     tri = np.full((80, 80), FREE, dtype=np.int8)
     tri[30:50, :] = OCCUPIED  # a 2 m thick band; the start lies in its middle
     grid = grid_of(tri, 0.1)
-    cfg = NavigationConfig(goal_tolerance_m=0.0)
+    cfg = NavigationConfig(goal_tolerance_m=0.0, fallback_goal_tolerance_m=0.0)
     assert plan(grid, centre(grid, (40, 40)), centre(grid, (5, 40)), RADIUS, cfg) is None
     assert plan(grid, centre(grid, (32, 40)), centre(grid, (5, 40)), RADIUS, cfg) is not None
 

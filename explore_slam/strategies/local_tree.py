@@ -23,7 +23,12 @@ import numpy as np
 
 from explore_slam.atlas import Atlas
 from explore_slam.config import RunConfig
-from explore_slam.frontier import FrontierResult, detect_frontiers, frontier_cells
+from explore_slam.frontier import (
+    FrontierResult,
+    detect_frontiers,
+    frontier_cells,
+    segment_frontiers,
+)
 from explore_slam.grid import GridFrame, OccupancyGrid
 from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
@@ -42,6 +47,10 @@ from explore_slam.strategies.base import (
 from explore_slam.tree import FrontierTree, NodeState, PredictedEdge, format_loop
 
 log = logging.getLogger(__name__)
+
+#: A frontier found again at a revisit is new only if its representative lies farther than
+#: this from every earlier child of the node, metres.
+_DUPLICATE_M = 1.0
 
 
 @dataclass
@@ -190,7 +199,7 @@ class LocalTreeStrategy(Strategy):
         self.node_key[node] = key
         if self.cfg.slam.enabled and self.cfg.slam.chance_loops and key > 0:
             self._chance_loop(node, key, scan, info)
-        self._register_children(node, grid, info)
+        self._register_children(node, info)
 
     def _cross_check_maps(self, node: int) -> set[int]:
         """Maps merged for the cross-check of Fig. 3: current, parent and previous.
@@ -216,20 +225,91 @@ class LocalTreeStrategy(Strategy):
                     maps.add(mid)
         return maps
 
-    def _register_children(self, node: int, grid: OccupancyGrid, info: Arrival) -> None:
+    def _frontiers(self, node: int, maps: set[int]) -> FrontierResult:
+        """Frontier segments of ``node`` (in its grid's frame), cross-checked (Fig. 3).
+
+        ``paper``: cells that are frontier both in the node's own map and in the merge of
+        the current, parent and previous maps. ``neighbours``: the frontier of the merge
+        of those and the nearby maps, kept where it borders the free space this node's own
+        scan saw (so the robot reaches it through space it mapped itself). The second also
+        finds a frontier that other nodes pushed deeper than this node can see, which a
+        strict intersection would lose.
+        """
+        grid = self.atlas.grids[node]
         grid_pose = self.atlas.grid_poses[node]
         est_grid = self.node_estimate(node).compose(grid_pose)
-        maps = self._cross_check_maps(node)
         merged = self.atlas.render_maps(maps, est_grid, grid.frame)
         robot_xy = _apply(grid_pose.inverse(), (0.0, 0.0))
-        result = detect_frontiers(grid, robot_xy, self.cfg.frontier, merged=merged)
+        fcfg = self.cfg.frontier
+        if fcfg.cross_check == "paper":
+            return detect_frontiers(grid, robot_xy, fcfg, merged=merged)
+        near = cv2.dilate(grid.free_mask().astype(np.uint8), np.ones((5, 5), np.uint8))
+        cells = frontier_cells(merged, fcfg) & near.astype(bool)
+        segments, n_small, n_small_cells = segment_frontiers(cells, grid.frame, robot_xy, fcfg)
+        mask = np.zeros(grid.shape, dtype=bool)
+        for seg in segments:
+            mask[seg.cells[:, 0], seg.cells[:, 1]] = True
+        n = int(cells.sum())
+        return FrontierResult(
+            mask=mask,
+            segments=segments,
+            n_edge_cells=n,
+            n_frontier_cells=n,
+            n_dropped_cross_check=0,
+            n_dropped_small_segments=n_small,
+            n_dropped_small_cells=n_small_cells,
+        )
+
+    def _known_places(self, node: int, maps: set[int]) -> np.ndarray:
+        """(k, 2) estimate-frame places near ``node`` that are visited or already targeted.
+
+        The visited members of the nearby maps and the target of every child of theirs
+        (visited, unvisited or retired), ``node`` and its own target left out (the robot may
+        have stopped short of it): a frontier segment whose representative
+        falls within ``_DUPLICATE_M`` of one is not registered again, so an unobservable
+        frontier is not chased from node to node. Local: only nearby maps are looked at.
+        """
+        places = []
+        for mid in maps:
+            for k in self.atlas.maps[mid].poses:
+                if k != node:
+                    places.append(self.node_position(k))
+                est = self.node_estimate(k)
+                for c in self.tree.nodes[k].children:
+                    if c == node:
+                        continue
+                    edge = self.tree.nodes[c].edge_minus
+                    assert edge is not None
+                    places.append(_apply(est, (edge.pose.x(), edge.pose.y())))
+        return np.array(places, dtype=float).reshape(-1, 2)
+
+    def _register_children(self, node: int, info: Arrival, revisit: bool = False) -> None:
+        """Register one child per frontier segment, with its predicted edge Edge-.
+
+        At a revisit (``neighbours`` mode) the node looks again with what the merges have
+        brought; segments near one of its earlier children are not registered twice.
+        """
+        maps = self._cross_check_maps(node)
+        result = self._frontiers(node, maps)
         self.last_frontiers = result
         info.n_frontier_cells = int(result.mask.sum())
         info.n_segments = len(result.segments)
-        if not result.segments:
+        grid_pose = self.atlas.grid_poses[node]
+        grid = self.atlas.grids[node]
+        segments = result.segments
+        goals = [_apply(grid_pose, s.representative_xy) for s in segments]
+        if segments and self.cfg.frontier.cross_check == "neighbours":
+            taken = self._known_places(node, maps)
+            if len(taken):
+                est = self.node_estimate(node)
+                g = np.array([_apply(est, xy) for xy in goals])
+                d = np.linalg.norm(g[:, None, :] - taken[None, :, :], axis=2).min(axis=1)
+                keep = np.flatnonzero(d > _DUPLICATE_M)
+                segments = [segments[i] for i in keep]
+                goals = [goals[i] for i in keep]
+        if not segments:
             return
         window = self._window(self.node_estimate(node), (0.0, 0.0), maps)
-        goals = [_apply(grid_pose, s.representative_xy) for s in result.segments]
         paths = plan_many(
             window,
             (0.0, 0.0),
@@ -237,7 +317,7 @@ class LocalTreeStrategy(Strategy):
             self.cfg.motion.robot_radius_m,
             self.cfg.navigation,
         )
-        for seg, goal, path in zip(result.segments, goals, paths, strict=True):
+        for seg, goal, path in zip(segments, goals, paths, strict=True):
             x, y = goal
             cells_xy = np.array(
                 [_apply(grid_pose, p) for p in grid.frame.cell_to_xy(seg.cells)]
@@ -269,6 +349,8 @@ class LocalTreeStrategy(Strategy):
         self.graph.add_loop(self.node_key[node], key, match.pose, match.covariance)
         self.graph.optimize()
         self._close(node, [node, child], None, "induced", match, key, info)
+        if self.cfg.frontier.cross_check == "neighbours":
+            self._register_children(node, info, revisit=True)
 
     def _chance_loop(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
         """A new node that lands where a visited node already is: verify by scan match."""
