@@ -42,13 +42,13 @@ class MotionConfig(_Section):
     """Radius of the robot's circular footprint in metres."""
     step_m: float = Field(0.25, gt=0.0, le=10.0)
     """Longest translation of one odometry reading in metres; longer moves are split."""
-    alpha1: float = Field(0.0003, ge=0.0, le=1.0)
+    alpha1: float = Field(0.00005, ge=0.0, le=1.0)
     """Rotation noise from rotation, rad^2 of variance per rad^2 turned."""
-    alpha2: float = Field(0.0001, ge=0.0, le=1.0)
+    alpha2: float = Field(0.00005, ge=0.0, le=1.0)
     """Rotation noise from translation, rad^2 of variance per m^2 driven."""
-    alpha3: float = Field(0.002, ge=0.0, le=1.0)
+    alpha3: float = Field(0.001, ge=0.0, le=1.0)
     """Translation noise from translation, m^2 of variance per m^2 driven."""
-    alpha4: float = Field(0.0001, ge=0.0, le=1.0)
+    alpha4: float = Field(0.00005, ge=0.0, le=1.0)
     """Translation noise from rotation, m^2 of variance per rad^2 turned."""
     linear_speed_mps: float = Field(0.5, gt=0.0)
     """Driving speed in m/s, for the simulated-time timeline only."""
@@ -140,8 +140,11 @@ class SlamConfig(_Section):
     """Loop factor: heading standard deviation floor of a scan match, radians."""
     huber_k: float = Field(1.345, gt=0.0)
     """Huber threshold of the robust loop noise model, in standard deviations."""
+    match_min_overlap: float = Field(0.3, ge=0.0, le=1.0)
+    """A scan match needs at least this fraction of its endpoints on cells the map knows."""
     match_min_score: float = Field(0.8, ge=0.0, le=1.0)
-    """A scan match below this score (fraction of endpoints on the map's walls) adds no factor."""
+    """A scan match scoring below this where it overlaps the map (mean likelihood-field value of
+    the endpoints on known cells) adds no factor."""
     match_window_sigmas: float = Field(3.0, gt=0.0)
     """Half-width of the correlative search window in standard deviations of the pose prior."""
     match_window_min_m: float = Field(0.3, gt=0.0)
@@ -151,9 +154,11 @@ class SlamConfig(_Section):
     match_ambiguity_ratio: float = Field(0.9, gt=0.0, le=1.0)
     """A scan match is ambiguous (no factor) when a distinct pose (endpoints >= 3 field sigmas
     away on average) scores at least this fraction of the best score (dimensionless)."""
+    register_legs: bool = True
+    """Match each new node's scan against its parent's map: a second measurement of Edge+."""
     chance_loops: bool = True
     """Look for loop closures by chance at nodes the estimate says the robot is near."""
-    chance_gate_m: float = Field(1.5, gt=0.0)
+    chance_gate_m: float = Field(3.0, gt=0.0)
     """Gate for chance revisits: estimated distance to a visited node's pose, metres."""
     corrupt_loop_fraction: float = Field(0.0, ge=0.0, le=1.0)
     """Testing: fraction of loop measurements replaced by wrong ones on purpose."""
@@ -176,7 +181,15 @@ class ShortestFrontierConfig(_Section):
     """The paper's baseline: one global map, shortest path to the nearest frontier."""
 
     group_radius_m: float = Field(1.0, gt=0.0)
-    """Frontier cells within this distance of each other form one group with one representative."""
+    """Touching frontier cells within this distance of a group's seed cell form one group with
+    one representative (the group spans at most twice this), metres."""
+    rescan_radius_m: float = Field(0.5, ge=0.0)
+    """A goal cell closer than this to a place the robot scanned from or set out for is not
+    chosen again, metres (0 allows rescans; the run then relies on the step budget)."""
+    avoid_unknown: bool = True
+    """Plan first on cells where the robot's disc stays off unknown cells (robot radius plus
+    half a cell diagonal, metres), and on the plain traversable mask only if no frontier is
+    reachable that way."""
 
 
 class RunConfig(_Section):

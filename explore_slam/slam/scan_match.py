@@ -90,10 +90,16 @@ class MatchResult:
     n_points: int
     """Number of finite endpoints used."""
     ok: bool
-    """``score >= match_min_score`` and no distinct pose scores ``match_ambiguity_ratio`` of it."""
+    """``overlap_score >= match_min_score``, ``overlap >= match_min_overlap``, and no distinct
+    pose scores ``match_ambiguity_ratio`` of the best."""
     second_score: float = 0.0
     """Score of the best distinct pose found (exact when it makes the match ambiguous,
     otherwise a lower bound: the search stops once no distinct pose can reach the ratio)."""
+    overlap: float = 1.0
+    """Fraction of the endpoints that land, at ``pose``, on cells the reference map knows."""
+    overlap_score: float = 0.0
+    """Mean field value over those endpoints only: how well the scan fits where the two views
+    overlap, so a correct match of a scan that also sees new space still scores high."""
 
     def tangent_covariance(self) -> np.ndarray:
         """The covariance in GTSAM's convention for ``Pose2``: x, y in the robot's frame at
@@ -270,7 +276,12 @@ def match_scan(
     lattice = gtsam.Pose2(prior.x() + bb * res, prior.y() + ab * res, prior.theta() + d_theta[rb])
     pose = _refine(fpad, pts, lattice, (ox - pad * res, oy - pad * res), res, step)
     ambiguous = second >= threshold
-    ok = best >= config.match_min_score and not ambiguous
+    overlap, overlap_score = _overlap(pts, grid, pose)
+    ok = (
+        overlap_score >= config.match_min_score
+        and overlap >= config.match_min_overlap
+        and not ambiguous
+    )
     log.debug(
         "scan match: score %.3f second %.3f n=%d R=%d window=%d cells -> ok=%s",
         best,
@@ -280,7 +291,28 @@ def match_scan(
         wc,
         ok,
     )
-    return MatchResult(pose, best, cov, n, bool(ok), max(second, 0.0))
+    return MatchResult(pose, best, cov, n, bool(ok), max(second, 0.0), overlap, overlap_score)
+
+
+def _overlap(points: np.ndarray, grid: OccupancyGrid, pose: gtsam.Pose2) -> tuple[float, float]:
+    """(fraction of endpoints on known cells of ``grid`` at ``pose``, mean field over them).
+
+    "Known" is grown by one cell, so an endpoint just beside a mapped wall still counts.
+    """
+    m = pose.matrix()
+    xy = points @ m[:2, :2].T + m[:2, 2]
+    rc = grid.frame.xy_to_cell(xy)
+    inside = grid.frame.contains(rc)
+    if not inside.any():
+        return 0.0, 0.0
+    known = cv2.dilate(grid.known_mask().astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    rc = rc[inside]
+    on = known[rc[:, 0], rc[:, 1]]
+    if not on.any():
+        return 0.0, 0.0
+    field = likelihood_field(grid)
+    vals = field[rc[on, 0], rc[on, 1]]
+    return float(on.sum()) / len(points), float(vals.mean())
 
 
 def _scores(
