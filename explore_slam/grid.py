@@ -171,12 +171,29 @@ class OccupancyGrid:
 
 
 def entropy_of_logodds(logodds: np.ndarray) -> np.ndarray:
-    """Eq. 1 in bits, from log-odds: the binary entropy of P(O) = sigmoid(logodds)."""
-    p = 1.0 / (1.0 + np.exp(-logodds.astype(np.float32)))
-    q = 1.0 - p
-    with np.errstate(divide="ignore", invalid="ignore"):
-        h = -(p * np.log2(p) + q * np.log2(q))
-    return np.nan_to_num(h, nan=0.0).astype(np.float32)
+    """Eq. 1 in bits, from log-odds: the binary entropy of P(O) = sigmoid(logodds).
+
+    Exactly 1 bit at 0 (unknown) and symmetric in the sign; float32 like the grids.
+    """
+    src = np.ascontiguousarray(logodds, dtype=np.float32)
+    out = np.empty_like(src)
+    _entropy(src.ravel(), out.ravel())
+    return out
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _entropy(lo: np.ndarray, out: np.ndarray) -> None:
+    """h(l) = log2(1 + e^-|l|) + |l| e^-|l| / ((1 + e^-|l|) ln 2), the stable form of Eq. 1."""
+    inv_ln2 = 1.0 / math.log(2.0)
+    for i in range(lo.shape[0]):
+        a = abs(float(lo[i]))
+        if a == 0.0:
+            out[i] = 1.0
+        elif a > 60.0:
+            out[i] = 0.0
+        else:
+            e = math.exp(-a)
+            out[i] = (math.log1p(e) + a * e / (1.0 + e)) * inv_ln2
 
 
 @numba.njit(cache=True, nogil=True)
