@@ -1,19 +1,28 @@
-"""Benchmarks: medians of the hot kernels on fixed synthetic inputs.
+"""Benchmarks: medians of the hot kernels on fixed synthetic inputs, and the scaling
+benchmark (DFS and SF on the ``campus`` family at x1, x4, x16, x64 area).
 
-Only timings; printing is the command line's job. Each entry gives its median in
-milliseconds and the target it is held to.
+Only timings; printing and writing ``bench.json`` are the command line's job. Each kernel
+entry gives its median in milliseconds and the target it is held to. The scaling benchmark
+tests the paper's claim (sec. 5.2, Figs. 11-12) that DFS decision time stays flat as the
+world grows while SF's grows with the map.
 """
 
 from __future__ import annotations
 
+import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import gtsam
 import numpy as np
 
 from explore_slam.config import FrontierConfig, GridConfig, SensorConfig
+from explore_slam.errors import ConfigError
 from explore_slam.grid import GridFrame, OccupancyGrid
+
+log = logging.getLogger(__name__)
 
 
 def _median_ms(fn: Callable[[], object], repeats: int) -> float:
@@ -82,3 +91,192 @@ def kernel_medians(repeats: int = 200) -> dict[str, tuple[float, float]]:
         2.0,
     )
     return out
+
+
+# ------------------------------------------------------------------- warm-up
+_warm = False
+
+
+def warm_up() -> float:
+    """Run both planners for a few steps on ``tiny`` once per process; returns seconds spent.
+
+    The first call of each numba kernel in a process loads (or compiles) it, which would
+    otherwise land inside the first decision step of the first run (up to seconds) and
+    inflate its max decision time. Later calls return 0 at once. Never raises.
+    """
+    global _warm
+    if _warm:
+        return 0.0
+    _warm = True
+    t0 = time.perf_counter()
+    try:
+        from explore_slam.config import build_config
+        from explore_slam.experiment import run
+
+        for planner in ("dfs", "sf"):
+            cfg = build_config(
+                None, ["explorer.max_steps=3"], world="tiny", planner=planner, start=1
+            )
+            run(cfg)
+    except Exception:  # a warm-up is an optimisation only
+        log.warning("warm-up failed", exc_info=True)
+    return time.perf_counter() - t0
+
+
+# ------------------------------------------------------------- scaling benchmark
+#: Campus scales of the scaling benchmark (area x1, x4, x16, x64; see ``worldgen.campus``).
+SCALING_SIZES = (1, 4, 16, 64)
+#: Step budget per unit of campus area: the default budget (400 steps) grows with the area.
+STEPS_PER_SCALE = 400
+#: Travel budget per unit of campus area, metres.
+TRAVEL_M_PER_SCALE = 5000.0
+#: A worker reports its progress every this many decision steps.
+_PROGRESS_EVERY = 5
+
+
+@dataclass(frozen=True)
+class ScalingCase:
+    """One run of the scaling benchmark: campus ``scale``, ``planner``, run ``seed``."""
+
+    scale: int
+    planner: str
+    seed: int = 0
+    overrides: tuple[str, ...] = ()
+    """``--set`` items applied after the scaled budgets."""
+
+
+class _QueueObserver:
+    """Puts ``(scale, planner, step, n_nodes)`` on a queue every few steps (worker -> CLI)."""
+
+    def __init__(self, case: ScalingCase, queue: Any):
+        self.case, self.queue = case, queue
+
+    def on_start(self, strategy: Any) -> None: ...
+
+    def on_step(self, step: Any, strategy: Any) -> None:
+        if step.step % _PROGRESS_EVERY == 0:
+            self.queue.put((self.case.scale, self.case.planner, step.step + 1, strategy.n_nodes))
+
+    def on_move(self, step: Any, strategy: Any) -> None: ...
+
+    def on_finish(self, outcome: Any, strategy: Any) -> None: ...
+
+
+def scaling_config(case: ScalingCase) -> Any:
+    """The run config of a case: noise on, start 1, budgets scaled with the campus area."""
+    from explore_slam.config import build_config
+
+    budgets = [
+        f"explorer.max_steps={STEPS_PER_SCALE * case.scale}",
+        f"explorer.max_travel_m={TRAVEL_M_PER_SCALE * case.scale}",
+    ]
+    return build_config(
+        None,
+        [*budgets, *case.overrides],
+        world=f"campus:x{case.scale}",
+        start=1,
+        planner=case.planner,
+        seed=case.seed,
+        noise="default",
+    )
+
+
+def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
+    """Run one case (in a worker process) and return its record for ``bench.json``.
+
+    Keys: ``scale``, ``planner``, ``seed``, ``world``, ``status``, ``reason``, ``n_steps``,
+    ``n_nodes``, ``coverage``, ``cells`` (world rows x cols), ``decision_time_s``
+    (min/max/mean/median/p95), ``quarter_ratio``, ``wall_time_s``, ``decision_times_s``.
+    """
+    from explore_slam.experiment import run
+    from explore_slam.metrics import quarter_ratio
+    from explore_slam.worldgen import campus
+
+    warm_up()
+    cfg = scaling_config(case)
+    world = campus(case.scale, 0)
+    observers = [_QueueObserver(case, queue)] if queue is not None else []
+    t0 = time.perf_counter()
+    res = run(cfg, observers=observers, world=world).result  # type: ignore[arg-type]
+    times = [float(t) for t in res["decision_times_s"]]
+    return {
+        "scale": case.scale,
+        "planner": case.planner,
+        "seed": case.seed,
+        "world": world.name,
+        "cells": list(world.occupied.shape),
+        "status": res["status"],
+        "reason": res["reason"],
+        "n_steps": res["n_steps"],
+        "n_nodes": res["n_nodes"],
+        "coverage": res["coverage"],
+        "decision_time_s": res["decision_time_s"],
+        "quarter_ratio": quarter_ratio(times),
+        "wall_time_s": time.perf_counter() - t0,
+        "decision_times_s": times,
+    }
+
+
+def add_median_ratios(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Set ``median_ratio`` = median decision time over the same planner's at x1 (None
+    without an x1 record). Returns the records, sorted by planner order then scale."""
+    base = {r["planner"]: r["decision_time_s"]["median"] for r in records if r["scale"] == 1}
+    for r in records:
+        b = base.get(r["planner"])
+        r["median_ratio"] = r["decision_time_s"]["median"] / b if b else None
+    return sorted(records, key=lambda r: (r["planner"], r["scale"]))
+
+
+def scaling_benchmark(
+    sizes: Sequence[int] = SCALING_SIZES,
+    planners: Sequence[str] = ("dfs", "sf"),
+    seed: int = 0,
+    jobs: int = 2,
+    overrides: Sequence[str] = (),
+    on_progress: Callable[[str, Any], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run every (size, planner) on ``campus:x<size>`` in ``jobs`` processes (largest first,
+    so the longest run starts at once) and return the records of :func:`run_scaling_case`
+    with ``median_ratio`` (see :func:`add_median_ratios`).
+
+    ``on_progress(kind, payload)`` gets ``("step", (scale, planner, step, n_nodes))`` every
+    few steps of a run and ``("done", record)`` when one ends; it is called in this process.
+    """
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from explore_slam.worldgen import CAMPUS_SCALES
+
+    for s in sizes:
+        if s not in CAMPUS_SCALES:
+            raise ConfigError(
+                f"campus size must be one of {', '.join(map(str, CAMPUS_SCALES))}, got {s}"
+            )
+    for p in planners:
+        if p not in ("dfs", "sf"):
+            raise ConfigError(f"unknown planner '{p}': choose dfs or sf")
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1, got {jobs}")
+    cases = [
+        ScalingCase(s, p, seed, tuple(overrides))
+        for s in sorted(set(sizes), reverse=True)
+        for p in planners
+    ]
+    scaling_config(cases[0])  # a bad --set fails here, before any process starts
+    notify = on_progress or (lambda kind, payload: None)
+    records: list[dict[str, Any]] = []
+    from explore_slam.sweep import _mp_context
+
+    ctx = _mp_context()
+    with ctx.Manager() as manager:
+        queue = manager.Queue()
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            pending = {pool.submit(run_scaling_case, c, queue) for c in cases}
+            while pending:
+                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                while not queue.empty():
+                    notify("step", queue.get())
+                for f in done:
+                    rec = f.result()
+                    records.append(rec)
+                    notify("done", rec)
+    return add_median_ratios(records)

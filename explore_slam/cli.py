@@ -13,7 +13,6 @@ import traceback
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
-import click
 import typer
 
 from explore_slam.errors import ConfigError, ExploreSlamError
@@ -45,7 +44,9 @@ SetOpt = Annotated[
 
 
 def _err(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
+    """One line on stderr: ``error: message`` (line breaks in ``message`` become spaces)."""
+    one_line = " ".join(part.strip() for part in str(message).splitlines() if part.strip())
+    typer.echo(f"error: {one_line}", err=True)
 
 
 def _parse_pose(text: str) -> tuple[float, float, float]:
@@ -290,6 +291,141 @@ def config_dump(config: ConfigOpt = None, sets: SetOpt = None) -> None:
     typer.echo(cfg.to_yaml(), nl=False)
 
 
+# -------------------------------------------------------------------- sweep
+@app.command()
+def sweep(
+    world: Annotated[
+        str, typer.Option("--world", "-w", help="Worlds, comma-separated (names or YAML paths).")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Sweep folder to write.")],
+    starts: Annotated[
+        str, typer.Option("--starts", help="all, or start indices from 1: 1,3,5 or 1-7.")
+    ] = "all",
+    planners: Annotated[
+        str, typer.Option("--planners", help="Planners, comma-separated: dfs,sf.")
+    ] = "dfs,sf",
+    seeds: Annotated[str, typer.Option("--seeds", help="Seeds: 0-2 or 0,4.")] = "0",
+    noise: Annotated[
+        str, typer.Option("--noise", help="default, or off for exact odometry and ranges.")
+    ] = "default",
+    config: ConfigOpt = None,
+    sets: SetOpt = None,
+    jobs: Annotated[
+        int | None, typer.Option("--jobs", "-j", min=1, help="Parallel runs (default: cores).")
+    ] = None,
+    engine: Annotated[str, typer.Option("--engine", help="local or dask.")] = "local",
+    scheduler: Annotated[
+        str | None, typer.Option("--scheduler", help="Dask scheduler address (--engine dask).")
+    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace a sweep folder holding another sweep.")
+    ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress.")] = False,
+) -> None:
+    """Run every combination of worlds x starts x planners x seeds (resumable), then write
+    results.csv and summary.md (the paper's Tables 2 and 3)."""
+    import os
+
+    from explore_slam.sweep import (
+        SweepSpec,
+        parse_int_list,
+        parse_name_list,
+        spec_config_data,
+    )
+    from explore_slam.sweep import sweep as run_sweep
+
+    _setup_logging(verbose)
+    if noise not in ("default", "off"):
+        raise ConfigError(f"--noise expects default or off, got '{noise}'")
+    if engine not in ("local", "dask"):
+        raise ConfigError(f"--engine expects local or dask, got '{engine}'")
+    start_list: Any = (
+        "all" if starts.strip().lower() == "all" else parse_int_list(starts, "--starts")
+    )
+    if start_list != "all" and 0 in start_list:
+        raise ConfigError("--starts counts from 1")
+    spec = SweepSpec(
+        worlds=parse_name_list(world, "--world"),
+        starts=start_list,
+        planners=parse_name_list(planners, "--planners"),
+        seeds=parse_int_list(seeds, "--seeds"),
+        noise=noise,  # type: ignore[arg-type]
+        config_data=spec_config_data(config, sets or []),
+        out=out,
+        jobs=jobs if jobs is not None else max(1, os.cpu_count() or 1),
+        engine=engine,  # type: ignore[arg-type]
+        scheduler=scheduler,
+        overwrite=overwrite,
+    )
+    display = None if quiet else _SweepProgress()
+    try:
+        res = run_sweep(spec, on_event=display.on_event if display is not None else None)
+    finally:
+        if display is not None:
+            display.close()
+    typer.echo(
+        f"{len(res.rows) - res.n_errors} of {res.n_total} runs finished "
+        f"({res.n_run} now, {res.n_skipped} before), {res.n_errors} failed; "
+        f"wall time {res.wall_time_s:.1f} s"
+    )
+    typer.echo(f"wrote {res.results_csv} and {res.summary_md}")
+    if res.interrupted is not None:
+        import signal
+
+        _err(f"interrupted by {res.interrupted}: {res.n_missing} runs left; rerun to finish")
+        sys.exit(128 + int(signal.Signals[res.interrupted]))  # 130 SIGINT, 143 SIGTERM
+    if res.n_errors:
+        for r in res.rows:
+            if r.get("status") == "error":
+                _err(f"{r['folder']}: {r['error']}")
+        _err(f"{res.n_errors} runs failed (tracebacks in their error.txt); rerun to retry them")
+        sys.exit(1)
+
+
+class _SweepProgress:
+    """A rich progress bar over the runs of a sweep."""
+
+    def __init__(self) -> None:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.progress = Progress(
+            TextColumn("[bold]sweep[/]"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[info]}"),
+            redirect_stderr=False,
+        )
+        self.task: Any = None
+
+    def on_event(self, ev: Any) -> None:
+        if ev.kind == "start":
+            self.progress.start()
+            self.task = self.progress.add_task(
+                "sweep", total=ev.total, completed=ev.done, info=f"{ev.done} already finished"
+            )
+        elif ev.kind == "run" and self.task is not None:
+            r = ev.row
+            info = f"{r['folder']}: {r['status']}"
+            if r.get("status") == "error":
+                info += f" ({r['error']})"[:80]
+            self.progress.update(self.task, completed=ev.done, info=info)
+        elif ev.kind == "stopping":
+            self.progress.console.print(f"[yellow]{ev.message}[/]")
+
+    def close(self) -> None:
+        self.progress.stop()
+
+
 # -------------------------------------------------------------------- bench
 @app.command()
 def bench(
@@ -299,16 +435,50 @@ def bench(
     repeats: Annotated[
         int, typer.Option("--repeats", min=5, help="Timed repeats per kernel.")
     ] = 200,
-    out: Annotated[Path | None, typer.Option("--out", help="Write bench.json here.")] = None,
+    sizes: Annotated[
+        str, typer.Option("--sizes", help="Campus sizes (area multiples): 1,4,16,64.")
+    ] = "1,4,16,64",
+    planners: Annotated[
+        str, typer.Option("--planners", help="Planners, comma-separated: dfs,sf.")
+    ] = "dfs,sf",
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Run seed (noise on).")] = 0,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Parallel runs.")] = 2,
+    sets: SetOpt = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Write bench.json here (default ./bench.json).")
+    ] = None,
 ) -> None:
-    """Benchmarks: per-kernel medians (and, without --kernels, the scaling benchmark)."""
+    """Benchmarks: per-kernel medians and, without --kernels, the scaling benchmark
+    (DFS and SF on campus worlds of growing area)."""
     import json
+    import time
 
     from rich.console import Console
     from rich.table import Table
 
     from explore_slam.bench import kernel_medians
 
+    if out is not None and (out.is_dir() or not out.parent.is_dir()):
+        raise ConfigError(f"--out expects a file in an existing folder, got '{out}'")
+    console = Console()
+    if not console.is_terminal:  # piped to a file: room for the whole table
+        console = Console(width=max(console.width, 120))
+    doc: dict[str, Any] = {}
+    if not kernels:
+        from explore_slam.sweep import parse_int_list, parse_name_list
+
+        size_list = parse_int_list(sizes, "--sizes")
+        planner_list = parse_name_list(planners, "--planners")
+        t0 = time.perf_counter()
+        records = _bench_scaling(console, size_list, planner_list, seed, jobs, sets or [])
+        doc["scaling"] = {
+            "sizes": size_list,
+            "planners": planner_list,
+            "seed": seed,
+            "wall_time_s": time.perf_counter() - t0,
+            "runs": records,
+        }
+        _print_scaling(console, records)
     medians = kernel_medians(repeats=repeats)
     t = Table(title=f"kernel medians ({repeats} repeats)")
     t.add_column("kernel")
@@ -316,9 +486,223 @@ def bench(
     t.add_column("target (ms)", justify="right")
     for name, (ms, target) in medians.items():
         t.add_row(name, f"{ms:.3f}", f"{target:g}")
-    Console().print(t)
+    console.print(t)
+    doc["kernels_ms"] = {k: v[0] for k, v in medians.items()}
+    if out is None and not kernels:
+        out = Path("bench.json")
     if out is not None:
-        out.write_text(json.dumps({"kernels_ms": {k: v[0] for k, v in medians.items()}}, indent=2))
+        try:
+            out.write_text(json.dumps(doc, indent=2) + "\n")
+        except OSError as exc:
+            raise ExploreSlamError(f"cannot write {out}: {exc.strerror}") from None
+        typer.echo(f"wrote {out}")
+
+
+def _bench_scaling(
+    console: Any, sizes: list[int], planners: list[str], seed: int, jobs: int, sets: list[str]
+) -> list[dict[str, Any]]:
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    from explore_slam.bench import scaling_benchmark
+
+    with Progress(
+        SpinnerColumn(),
+        TextColumn("{task.description}"),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        console=console,
+        redirect_stderr=False,
+    ) as progress:
+        tasks = {
+            (s, p): progress.add_task(f"campus x{s} {p}", info="waiting")
+            for s in sorted(sizes, reverse=True)
+            for p in planners
+        }
+
+        plain = not console.is_terminal  # no live display: one line now and then instead
+
+        def on_progress(kind: str, payload: Any) -> None:
+            if kind == "step":
+                s, p, step, nodes = payload
+                progress.update(tasks[(s, p)], info=f"step {step}, nodes {nodes}")
+                if plain and step % 100 == 1 and step > 1:
+                    console.print(f"campus x{s} {p}: step {step}, nodes {nodes}")
+            else:
+                r = payload
+                if plain:
+                    console.print(
+                        f"campus x{r['scale']} {r['planner']}: {r['status']}, "
+                        f"{r['n_steps']} steps in {r['wall_time_s']:.1f} s"
+                    )
+                progress.update(
+                    tasks[(r["scale"], r["planner"])],
+                    info=f"{r['status']}: {r['n_steps']} steps in {r['wall_time_s']:.1f} s",
+                )
+                progress.stop_task(tasks[(r["scale"], r["planner"])])
+
+        return scaling_benchmark(sizes, planners, seed, jobs, sets, on_progress)
+
+
+def _print_scaling(console: Any, records: list[dict[str, Any]]) -> None:
+    from rich import box
+    from rich.table import Table
+
+    t = Table(
+        title="scaling: decision time per step on campus worlds (noise on)",
+        box=box.SIMPLE_HEAD,
+        caption="q4/q1: median of the last quarter of steps over the first; "
+        "med/x1: median over the same planner's at x1",
+    )
+    for col in ("size", "planner", "status", "cov.", "nodes", "steps"):
+        t.add_column(col, justify="left" if col in ("planner", "status") else "right")
+    for col in ("med ms", "p95 ms", "max ms", "q4/q1", "med/x1"):
+        t.add_column(col, justify="right")
+    for r in records:
+        dt = r["decision_time_s"]
+        ratio = r.get("median_ratio")
+        t.add_row(
+            f"x{r['scale']}",
+            r["planner"],
+            r["status"],
+            f"{r['coverage']:.3f}",
+            str(r["n_nodes"]),
+            str(r["n_steps"]),
+            f"{dt['median'] * 1e3:.1f}",
+            f"{dt['p95'] * 1e3:.1f}",
+            f"{dt['max'] * 1e3:.1f}",
+            f"{r['quarter_ratio']:.2f}",
+            "–" if ratio is None else f"{ratio:.2f}",
+        )
+    console.print(t)
+
+
+# --------------------------------------------------------------------- soak
+@app.command()
+def soak(
+    worlds: Annotated[
+        int, typer.Option("--worlds", "-n", min=1, help="Random procedural worlds to run.")
+    ] = 200,
+    planners: Annotated[
+        str, typer.Option("--planners", help="Planners, comma-separated: dfs,sf.")
+    ] = "dfs,sf",
+    seed0: Annotated[
+        int,
+        typer.Option("--seed0", min=0, help="First world seed (worlds seed0.., run seed = it)."),
+    ] = 0,
+    noise: Annotated[
+        str, typer.Option("--noise", help="default, or off for exact odometry and ranges.")
+    ] = "default",
+    jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Worker processes.")] = 2,
+    timeout: Annotated[
+        float,
+        typer.Option("--timeout", min=0.001, help="Seconds a run may take before it is a hang."),
+    ] = 120.0,
+    sets: SetOpt = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Write the soak report (JSON) here.")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress.")] = False,
+) -> None:
+    """Soak: every planner on N random procedural worlds, each run guarded by --timeout; a
+    table of completed / budget_exhausted / stuck / crashed / hung runs and coverage. Exits 1
+    if any run crashed or hung."""
+    import json
+
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from explore_slam.soak import soak as run_soak
+    from explore_slam.sweep import parse_name_list
+
+    _setup_logging(verbose)
+    if out is not None and (out.is_dir() or not out.parent.is_dir()):
+        raise ConfigError(f"--out expects a file in an existing folder, got '{out}'")
+    planner_list = parse_name_list(planners, "--planners")
+    console = Console()
+    progress = Progress(
+        TextColumn("[bold]soak[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[info]}"),
+        console=console,
+        redirect_stderr=False,
+        disable=quiet,
+    )
+    task = progress.add_task("soak", total=worlds * len(planner_list), info="")
+
+    def on_run(r: Any, done: int, total: int) -> None:
+        progress.update(task, completed=done, info=f"{r.planner} {r.spec}: {r.status}")
+
+    with progress:
+        report = run_soak(
+            worlds, planner_list, seed0, noise, jobs, timeout, sets or [], on_run=on_run
+        )
+    _print_soak(console, report)
+    if out is not None:
+        out.write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+        typer.echo(f"wrote {out}")
+    counts = report.counts()
+    if counts["crashed"] or counts["hung"]:
+        _err(f"{counts['crashed']} runs crashed and {counts['hung']} hung (listed above)")
+        sys.exit(1)
+
+
+def _print_soak(console: Any, report: Any) -> None:
+    from rich.table import Table
+
+    from explore_slam.soak import STATUSES, TARGET_COMPLETE
+
+    t = Table(
+        title=(
+            f"soak: {report.n_worlds} random worlds from seed {report.seed0}, noise "
+            f"{report.noise}, {report.jobs} jobs, timeout {report.budget_s:g} s, "
+            f"{report.wall_time_s:.0f} s"
+        )
+    )
+    t.add_column("planner")
+    for col in (*STATUSES, "complete %", "coverage min", "p5", "median"):
+        t.add_column(col, justify="right")
+
+    def fmt(v: float | None) -> str:
+        return "–" if v is None else f"{v:.4f}"
+
+    for p in [*report.planners, None]:
+        c, cov = report.counts(p), report.coverage_stats(p)
+        t.add_row(
+            p or "all",
+            *(str(c[s]) for s in STATUSES),
+            f"{100 * report.complete_fraction(p):.1f}",
+            fmt(cov["min"]),
+            fmt(cov["p5"]),
+            fmt(cov["median"]),
+        )
+    console.print(t)
+    fails = report.failures()
+    if fails:
+        f = Table(title=f"{len(fails)} runs that did not complete")
+        for col in ("world", "spec", "planner", "status", "coverage", "reason"):
+            f.add_column(col, justify="right" if col == "coverage" else "left")
+        for r in fails:
+            f.add_row(r.world, r.spec, r.planner, r.status, fmt(r.coverage), r.reason)
+        console.print(f)
+    c = report.counts()
+    met = report.meets_targets()
+    console.print(
+        f"targets (0 hangs, 0 crashes, >= {100 * TARGET_COMPLETE:g}% complete): "
+        + ("[green]met[/]" if met else "[red]not met[/]")
+        + f" — {c['hung']} hung, {c['crashed']} crashed, "
+        f"{100 * report.complete_fraction():.1f}% complete"
+    )
 
 
 # --------------------------------------------------------------------- view
@@ -339,17 +723,58 @@ def view(
         raise ExploreSlamError(f"the Rerun viewer exited with code {code}")
 
 
+def _parser_exceptions() -> tuple[
+    tuple[type[BaseException], ...], tuple[type[BaseException], ...], tuple[type[Exception], ...]
+]:
+    """The (exit, abort, usage-error) exception classes of the command-line parser.
+
+    Typer >= 0.22 vendors Click: its exceptions derive from ``typer.TyperException`` and are not
+    Click's, and Click need not be installed. Older Typers raise Click's own. Catch both.
+    """
+    exits: list[type[BaseException]] = [typer.Exit]
+    aborts: list[type[BaseException]] = [typer.Abort]
+    usage: list[type[Exception]] = []
+    typer_exc = getattr(typer, "TyperException", None)
+    if isinstance(typer_exc, type) and issubclass(typer_exc, Exception):
+        usage.append(typer_exc)
+    try:
+        import click
+    except ImportError:
+        pass
+    else:
+        exits.append(click.exceptions.Exit)
+        aborts.append(click.exceptions.Abort)
+        usage.append(click.ClickException)
+    return tuple(exits), tuple(aborts), tuple(usage)
+
+
+def _usage_message(exc: Exception) -> str:
+    """One line for a parser error (unknown option, bad value, missing argument ...)."""
+    fmt = getattr(exc, "format_message", None)
+    message = str(fmt() if callable(fmt) else exc)
+    ctx = getattr(exc, "ctx", None)
+    path = getattr(ctx, "command_path", None)
+    return f"{message} (see '{path} --help')" if path else message
+
+
 def main() -> None:
     """Entry point: one line and exit 2 for bad input, exit 1 for internal errors."""
+    exits, aborts, usage = _parser_exceptions()
     try:
-        app(standalone_mode=False)
-    except click.exceptions.Exit as exc:
-        sys.exit(exc.exit_code)
-    except click.exceptions.Abort:
+        code = app(prog_name="explore-slam", standalone_mode=False)
+    except exits as exc:
+        sys.exit(getattr(exc, "exit_code", 0))
+    except aborts:
         _err("aborted")
         sys.exit(130)
-    except click.ClickException as exc:
-        exc.show()
+    except usage as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":
+            # A bare `explore-slam`: the help (Typer's rich help is already on stdout).
+            help_text = str(getattr(exc, "format_message", lambda: "")())
+            if help_text.strip():
+                typer.echo(help_text, err=True)
+        else:
+            _err(_usage_message(exc))
         sys.exit(2)
     except ExploreSlamError as exc:
         _err(str(exc))
@@ -361,3 +786,10 @@ def main() -> None:
         traceback.print_exc()
         _err(f"internal error: {type(exc).__name__}: {exc}")
         sys.exit(1)
+    # Under standalone_mode=False a command's typer.Exit(code) comes back as the return value.
+    if isinstance(code, int) and not isinstance(code, bool) and code != 0:
+        sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()

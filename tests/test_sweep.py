@@ -1,0 +1,334 @@
+"""Sweeps: every run once, tables that match the run folders, resume, kill, errors, Dask."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from explore_slam import experiment
+from explore_slam.bench import ScalingCase, add_median_ratios, scaling_config
+from explore_slam.errors import ConfigError, RunFolderError
+from explore_slam.sweep import (
+    SweepSpec,
+    _FolderLock,
+    flatten_result,
+    load_results,
+    load_steps,
+    parse_int_list,
+    parse_name_list,
+    sweep,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+#: The command line of this source tree, whatever is installed.
+CLI = [
+    sys.executable,
+    "-c",
+    "import sys; from explore_slam.cli import main; sys.argv[0] = 'explore-slam'; main()",
+]
+
+
+def _env() -> dict[str, str]:
+    return {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+    }
+
+
+def _spec(out: Path, **kw: Any) -> SweepSpec:
+    base: dict[str, Any] = dict(
+        worlds=["tiny"], starts=[1, 2], planners=["dfs", "sf"], seeds=[0], out=out, jobs=2
+    )
+    base.update(kw)
+    return SweepSpec(**base)
+
+
+def _results(out: Path) -> dict[Path, Path]:
+    """result.json files under a sweep folder, by run folder."""
+    return {p.parent: p for p in out.glob("runs/*/*/*/*/result.json")}
+
+
+def _csv_rows(out: Path) -> list[dict[str, str]]:
+    with open(out / "results.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _mtimes(out: Path) -> dict[Path, int]:
+    return {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*") if p.is_file()}
+
+
+# ----------------------------------------------------------------------- parsing
+def test_parse_lists_known_answers_and_errors() -> None:
+    assert parse_int_list("0-2", "--seeds") == [0, 1, 2]
+    assert parse_int_list("0,4", "--seeds") == [0, 4]
+    assert parse_int_list("1-3,7,2", "--starts") == [1, 2, 3, 7]
+    assert parse_name_list("corridor, hall,corridor", "--world") == ["corridor", "hall"]
+    for bad in ("", "a", "3-1", "1-", "1.5"):
+        with pytest.raises(ConfigError, match="--seeds"):
+            parse_int_list(bad, "--seeds")
+
+
+def test_bad_spec_fails_before_any_file(tmp_path: Path) -> None:
+    out = tmp_path / "sw"
+    with pytest.raises(ConfigError, match="has 3 starts"):
+        sweep(_spec(out, starts=[1, 4]))
+    with pytest.raises(ConfigError, match=r"sensor\.n_beams"):
+        sweep(_spec(out, config_data={"sensor": {"nbeams": 3}}))
+    with pytest.raises(ConfigError, match="planner"):
+        sweep(_spec(out, planners=["bfs"]))
+    assert not out.exists()
+
+
+# ------------------------------------------------------------- one sweep, reused
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any]:
+    out = tmp_path_factory.mktemp("sweep") / "tiny"
+    res = sweep(_spec(out))
+    return out, res
+
+
+def test_every_run_once_and_csv_matches_result_json(tiny_sweep: tuple[Path, Any]) -> None:
+    out, res = tiny_sweep
+    assert res.ok and res.n_total == 4 and res.n_run == 4 and res.n_skipped == 0
+    expected = {out / f"runs/tiny/{p}/start{s}/seed0" for s in (1, 2) for p in ("dfs", "sf")}
+    assert set(_results(out)) == expected
+    rows = _csv_rows(out)
+    assert len(rows) == 4
+    assert len({r["folder"] for r in rows}) == 4
+    assert {"decision_time_s.median", "decision_time_s.max", "status", "error"} <= set(rows[0])
+    assert "decision_times_s" not in rows[0] and "versions.python" not in rows[0]
+    for row in rows:
+        result = json.loads((out / row["folder"] / "result.json").read_text())
+        assert (row["world"], row["planner"], int(row["start"]), int(row["seed"])) == (
+            "tiny",
+            result["planner"],
+            result["start"],
+            0,
+        )
+        assert row["status"] == result["status"] and row["error"] == ""
+        flat = flatten_result(result)
+        assert flat["decision_time_s.median"] == result["decision_time_s"]["median"]
+        for key, value in flat.items():
+            assert row[key] == ("" if value is None else str(value)), key
+    # The API returns the same rows, typed.
+    loaded = load_results(out)
+    assert [r["folder"] for r in loaded] == [r["folder"] for r in rows]
+    assert all(isinstance(r["n_measurements"], int) for r in loaded)
+    steps = load_steps(out / loaded[0]["folder"])
+    result0 = json.loads((out / loaded[0]["folder"] / "result.json").read_text())
+    assert [s["decision_time_s"] for s in steps] == result0["decision_times_s"]
+
+
+def test_summary_has_the_paper_table(tiny_sweep: tuple[Path, Any]) -> None:
+    out, _ = tiny_sweep
+    md = (out / "summary.md").read_text()
+    lines = md.splitlines()
+    assert "| Starting position | 1 |  | 2 |  |" in lines
+    assert "| Method | DFS | SF | DFS | SF |" in lines
+    order = [(1, "dfs"), (1, "sf"), (2, "dfs"), (2, "sf")]
+    res = {
+        k: json.loads((out / f"runs/tiny/{k[1]}/start{k[0]}/seed0/result.json").read_text())
+        for k in order
+    }
+    meas = "| # of measurements | " + " | ".join(str(res[k]["n_measurements"]) for k in order)
+    assert meas + " |" in lines
+    mx = " | ".join(f"{res[k]['decision_time_s']['max'] * 1e3:.1f}" for k in order)
+    assert f"| Max. time (ms) | {mx} |" in lines
+    nodes = f"| # of nodes | {res[(1, 'dfs')]['n_nodes']} | – | {res[(2, 'dfs')]['n_nodes']} | – |"
+    assert nodes in lines
+    for label in ("Travel distance (cells)", "Coverage", "Map accuracy", "ATE RMSE (m)"):
+        assert any(ln.startswith(f"| {label} |") for ln in lines), label
+    assert any(ln.startswith("Sweep wall time:") for ln in lines)
+
+
+def test_rerun_does_nothing_new(tiny_sweep: tuple[Path, Any]) -> None:
+    out, _ = tiny_sweep
+    before = _mtimes(out)
+    res = sweep(_spec(out))
+    assert res.ok and res.n_run == 0 and res.n_skipped == 4
+    assert _mtimes(out) == before
+    assert len(_csv_rows(out)) == 4
+    log = json.loads((out / "sweep_log.json").read_text())
+    assert [c["n_run"] for c in log["calls"]] == [4, 0]
+
+
+def test_other_spec_or_foreign_folder_is_refused(
+    tiny_sweep: tuple[Path, Any], tmp_path: Path
+) -> None:
+    out, _ = tiny_sweep
+    with pytest.raises(RunFolderError, match=r"different spec.*planners"):
+        sweep(_spec(out, planners=["dfs"]))
+    with pytest.raises(RunFolderError, match=r"different spec.*config"):
+        sweep(_spec(out, config_data={"sensor": {"n_beams": 180}}))
+    # One sweep per folder at a time (the lock another running sweep would hold).
+    held = _FolderLock(out)
+    held.acquire()
+    try:
+        with pytest.raises(RunFolderError, match="another sweep is running"):
+            sweep(_spec(out))
+    finally:
+        held.release()
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(RunFolderError, match=r"no sweep\.yaml"):
+        sweep(_spec(foreign))
+    assert (foreign / "notes.txt").read_text() == "mine"
+
+
+# ------------------------------------------------------------- kill and resume
+def test_killed_sweep_resumes_without_repeats(tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    args = ["sweep", "--world", "tiny", "--starts", "all", "--planners", "dfs,sf"]
+    args += ["--seeds", "0", "--jobs", "2", "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(
+        [*CLI, *args], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not _results(out):
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "no run finished in time"
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, stderr
+    assert "interrupted by SIGTERM" in stderr
+    finished = _results(out)
+    assert 1 <= len(finished) < 6
+    for p in finished.values():
+        assert json.loads(p.read_text())["status"] in ("complete", "budget_exhausted", "stuck")
+    # The table holds exactly the finished runs.
+    assert {out / r["folder"] for r in _csv_rows(out)} == set(finished)
+    done_mtimes = {p: p.stat().st_mtime_ns for p in finished.values()}
+    # A half-written run (no result.json) is cleared and redone.
+    planned = yaml.safe_load((out / "sweep.yaml").read_text())["folders"]
+    half = next(out / rel for rel in planned if out / rel not in finished)
+    half.mkdir(parents=True, exist_ok=True)
+    (half / "steps.csv").write_text("step\n0\n")
+    (half / ".result.json.tmp-1").write_text("{")
+
+    res = sweep(_spec(out, starts="all", jobs=1))  # jobs is not part of the spec
+    assert res.ok
+    assert res.n_skipped == len(finished) and res.n_run == 6 - len(finished)
+    assert len(_results(out)) == 6
+    for p, t in done_mtimes.items():
+        assert p.stat().st_mtime_ns == t, "a finished run was redone"
+    assert not (half / ".result.json.tmp-1").exists()
+    assert json.loads((half / "result.json").read_text())["n_steps"] >= 1
+    rows = _csv_rows(out)
+    assert len(rows) == 6 and len({r["folder"] for r in rows}) == 6
+
+
+def test_cli_refuses_another_spec_with_one_line(
+    tiny_sweep: tuple[Path, Any], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    from explore_slam.cli import main
+
+    out, _ = tiny_sweep
+    argv = ["explore-slam", "sweep", "--world", "tiny", "--seeds", "1", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as exc:
+        main()
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "different spec" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------------ failures
+def test_failing_run_is_recorded_and_the_sweep_goes_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "failing"
+    real = experiment.run
+
+    def flaky(cfg: Any, *args: Any, **kwargs: Any) -> Any:
+        if cfg.start == 2:
+            raise RuntimeError("injected failure")
+        return real(cfg, *args, **kwargs)
+
+    monkeypatch.setattr(experiment, "run", flaky)
+    spec = _spec(out, planners=["sf"], jobs=1)
+    res = sweep(spec)
+    assert not res.ok and res.n_errors == 1 and res.n_run == 2
+    by_start = {r["start"]: r for r in res.rows}
+    assert by_start[1]["status"] == "complete"
+    assert by_start[2]["status"] == "error"
+    assert by_start[2]["error"] == "RuntimeError: injected failure"
+    failed = out / "runs/tiny/sf/start2/seed0"
+    assert not (failed / "result.json").exists()
+    trace = (failed / "error.txt").read_text()
+    assert trace.startswith("Traceback") and "injected failure" in trace
+    rows = _csv_rows(out)
+    assert [r["status"] for r in rows] == ["complete", "error"]
+    assert rows[1]["error"] == "RuntimeError: injected failure"
+    assert "## Failed runs" in (out / "summary.md").read_text()
+    # Fixed: the rerun redoes only the failed run.
+    monkeypatch.undo()
+    again = sweep(spec)
+    assert again.ok and again.n_run == 1 and again.n_skipped == 1
+    assert not (failed / "error.txt").exists() and (failed / "result.json").exists()
+
+
+# ---------------------------------------------------------------------- dask
+def test_dask_local_cluster(tmp_path: Path) -> None:
+    pytest.importorskip("distributed")
+    out = tmp_path / "dask"
+    res = sweep(_spec(out, starts=[1], engine="dask", jobs=1))
+    assert res.ok and res.n_run == 2
+    assert len(_results(out)) == 2
+    assert [r["status"] for r in _csv_rows(out)] == ["complete", "complete"]
+    # The engine is not part of the spec: the local engine finds everything finished.
+    again = sweep(_spec(out, starts=[1], engine="local", jobs=1))
+    assert again.ok and again.n_run == 0
+
+
+def test_dask_missing_is_one_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import fails
+    out = tmp_path / "nodask"
+    with pytest.raises(ConfigError, match="needs the 'distributed' package"):
+        sweep(_spec(out, starts=[1], engine="dask"))
+    assert not out.exists()
+
+
+def test_local_engine_does_not_import_dask() -> None:
+    code = (
+        "import sys; import explore_slam.cli; from explore_slam.sweep import _LocalEngine; "
+        "e = _LocalEngine(1); e.close(); "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')]; "
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], env=_env(), check=True, timeout=120)
+
+
+# ---------------------------------------------------------------------- bench
+def test_scaling_budgets_and_median_ratios() -> None:
+    cfg = scaling_config(ScalingCase(16, "sf", 3))
+    assert (cfg.world, cfg.planner, cfg.seed, cfg.noise) == ("campus:x16", "sf", 3, "default")
+    assert cfg.explorer.max_steps == 16 * 400
+    recs = [
+        {"scale": s, "planner": p, "decision_time_s": {"median": m}}
+        for s, p, m in ((4, "sf", 0.5), (1, "sf", 0.1), (1, "dfs", 0.2), (4, "dfs", 0.3))
+    ]
+    out = add_median_ratios(recs)
+    assert [(r["planner"], r["scale"]) for r in out] == [
+        ("dfs", 1),
+        ("dfs", 4),
+        ("sf", 1),
+        ("sf", 4),
+    ]
+    assert [r["median_ratio"] for r in out] == pytest.approx([1.0, 1.5, 1.0, 5.0])
