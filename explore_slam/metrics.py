@@ -11,21 +11,34 @@ from collections.abc import Sequence
 import gtsam
 import numpy as np
 
+from explore_slam.config import GridConfig
 from explore_slam.grid import FREE, OCCUPIED, OccupancyGrid
 from explore_slam.sim.lidar import Scan
 from explore_slam.world import World
 
+#: Log-odds for the seen map: a cell counts as seen once any beam touched it, so the
+#: updates are chosen never to cancel (a hit outweighs a thousand passes).
+_SEEN = GridConfig(
+    l_occ=1000.0, l_free=-1.0, l_min=-1e9, l_max=1e9, known_threshold=0.5, hit_extension_m=0.05
+)
+
 
 class SeenMap:
-    """What the sensor has seen, in the world's own grid: every scan at its true pose."""
+    """What the sensor has seen, in the world's own grid: every scan at its true pose.
+
+    A cell is seen once a beam passed through it or ended on it (hits marked the way the
+    maps mark them, ``hit_extension_m`` past the range), however the evidence adds up.
+    """
 
     def __init__(self, world: World, reachable: np.ndarray):
-        self.grid = OccupancyGrid.empty(world.frame)
+        self.grid = OccupancyGrid.empty(world.frame, _SEEN)
         self.reachable = reachable
         self.n_reachable = int(reachable.sum())
 
     def add(self, true_pose: gtsam.Pose2, scan: Scan) -> None:
-        self.grid.integrate_scan(true_pose, scan.angles, scan.ranges, scan.hits)
+        self.grid.integrate_scan(
+            true_pose, scan.angles, scan.ranges, scan.hits, _SEEN.hit_extension_m
+        )
 
     def coverage(self) -> float:
         """Known fraction of the free cells reachable from the start (0..1)."""

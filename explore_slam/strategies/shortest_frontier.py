@@ -1,31 +1,69 @@
 """The paper's baseline (Sec. 5.2): one global map, the shortest path to the nearest frontier.
 
-Every scan is merged into a single global grid at the odometry pose (no loop closing,
-as in the paper). Frontier cells are found with the same detector as the local
-maps; "near frontiers are segmented into one frontier cell": cells within
-``sf.group_radius_m`` of each other form one group whose representative is the cell
-nearest to the group's mean (as Eq. 3). The robot drives the shortest collision-free
-path, over the whole global map, to the nearest representative, scans, and repeats
-until no reachable frontier is left. Its cost grows with the map, because a global
-search must.
+"In the SF algorithm, the robot merges local sensor data with the single global map at
+every decision step and finds the shortest path to the frontier position. [...] near
+frontiers are segmented into one frontier cell to reduce the computational time."
+
+One decision step (:meth:`ShortestFrontierStrategy.arrive`):
+
+1. The scan goes into a single global log-odds grid at the odometry pose (no loop closing,
+   as in the paper). The grid grows, in whole cells, whenever the sensor could reach past
+   its border, so a cell keeps its world position and content for the whole run.
+2. Frontier cells: the same detector as the local maps (:func:`frontier_cells`, Sec. 3.1
+   steps 1-2: Canny edges, Eq. 1-2 entropy window).
+3. Grouping (:func:`group_representatives`): touching frontier cells within
+   ``sf.group_radius_m`` of a seed cell form one group; its representative is the group's
+   cell nearest to the group's mean cell (as Eq. 3). Bounding a group's size keeps every
+   representative near the cells it stands for: a long frontier chain along a corridor
+   becomes several groups, never one whose mean lies behind a wall.
+4. One Dijkstra field from the robot over the **whole** known map (the bounding box of the
+   known cells: cells never seen change nothing; no window around the robot, which is why
+   the baseline's decision time grows with the map, Figs. 11-12). For each representative,
+   the goal is the reachable cell nearest to it *through known-free space* (within
+   ``navigation.goal_tolerance_m``, else ``fallback_goal_tolerance_m``), so a frontier seen
+   through a door is approached through the door, not from behind its wall; the chosen
+   representative is the one whose goal has the smallest path length (found by branch and
+   bound, with the answer of trying every representative).
+5. The path is the field's descent, string-pulled; the robot drives it from its estimated
+   pose (first hopping to the nearest traversable cell if it stands off one) and scans.
+
+Choices the paper leaves open, made so the baseline completes its maps:
+
+* **Known space first.** The field is first computed on the cells whose robot disc stays
+  off unknown cells (a wall not yet seen is unknown, and a path that grazes it makes the
+  robot touch it and stop short). Only when no frontier is reachable that way does it use
+  the plain traversable mask (clearance to occupied cells only), and then the same mask
+  without ``navigation.clearance_margin_m`` (a passage narrowed by a wall that odometry
+  drift drew into it).
+* **No rescans.** A goal cell within ``sf.rescan_radius_m`` of a place the robot already
+  scanned from, or already set out for, is never chosen again: a scan from there saw what
+  it could. A frontier that such a scan did not clear is approached from another cell
+  within the tolerance; when every such cell is used up, the frontier is given up. Since
+  goals are kept that far apart, the run ends in finitely many steps.
+
+The run ends ``complete`` when no frontier has a usable goal left.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+from collections.abc import Iterator
+from dataclasses import dataclass
 
 import cv2
 import gtsam
+import numba
 import numpy as np
 
 from explore_slam.config import RunConfig
 from explore_slam.frontier import frontier_cells
-from explore_slam.grid import GridFrame, OccupancyGrid
+from explore_slam.grid import FREE, UNKNOWN, GridFrame, OccupancyGrid
 from explore_slam.navigation import (
     START_SNAP_M,
     distance_field,
     extract_path,
-    nearest_reachable,
+    reachable_goal,
     simplify,
     traversable_mask,
 )
@@ -40,39 +78,189 @@ from explore_slam.strategies.base import (
     integrate,
 )
 
-#: A frontier near this many earlier goals is given up (the robot went there and it stayed).
-_MAX_ATTEMPTS = 3
-#: Margin added around the known area whenever the global grid grows, metres.
+log = logging.getLogger(__name__)
+
+#: Margin added around the needed area whenever the global grid grows, metres (growing in
+#: large steps keeps the number of re-allocations small).
 _GROW_MARGIN_M = 10.0
+
+#: Slack on squared radii (cells^2), so that a distance of exactly the radius counts as within.
+_R2_EPS = 1e-9
+
+__all__ = [
+    "Choice",
+    "ShortestFrontierStrategy",
+    "approach_cell",
+    "group_representatives",
+    "known_space_mask",
+]
+
+
+# --------------------------------------------------------------------------- grouping
 
 
 def group_representatives(mask: np.ndarray, radius_cells: float) -> list[np.ndarray]:
-    """Group frontier cells closer than ``radius_cells``; one representative (row, col) each.
+    """Representatives ``(row, col)`` int64 of the groups of near frontier cells.
 
-    The representative is the group's cell nearest to the group's mean cell (as Eq. 3).
-    Returned in order of component label (deterministic).
+    ``mask`` is bool ``(rows, cols)`` (the frontier cells); ``radius_cells`` in cells.
+    Cells are visited in row-major order; the first cell not yet in a group seeds a new
+    group, which takes every cell not yet in a group that is 8-connected to the seed
+    through frontier cells and lies within ``radius_cells`` (Euclidean, between cell
+    centres) of the seed. So groups never join cells of separate frontier pieces (the two
+    sides of a wall) and never span more than ``2 * radius_cells``.
+
+    Each group's representative is its cell nearest to the group's mean ``(row, col)``
+    (as Eq. 3; ties go to the first cell in row-major order). Returned in seed order
+    (row-major), one per group.
     """
+    mask = np.asarray(mask, dtype=bool)
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be 2-D, got shape {mask.shape}")
     if not mask.any():
         return []
-    k = max(1, int(round(radius_cells)))
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
-    grown = cv2.dilate(mask.astype(np.uint8), kernel)
-    _, labels = cv2.connectedComponents(grown, connectivity=8)
-    rows, cols = np.nonzero(mask)
+    _, labels = cv2.connectedComponents(mask.view(np.uint8), connectivity=8)
+    rows, cols = np.nonzero(mask)  # row-major order
     lab = labels[rows, cols]
-    order = np.argsort(lab, kind="stable")
-    rows, cols, lab = rows[order], cols[order], lab[order]
-    splits = np.flatnonzero(np.diff(lab)) + 1
-    reps = []
-    for r, c in zip(np.split(rows, splits), np.split(cols, splits), strict=True):
-        mr, mc = r.mean(), c.mean()
-        i = int(np.argmin((r - mr) ** 2 + (c - mc) ** 2))
-        reps.append(np.array([r[i], c[i]]))
-    return reps
+    order = np.argsort(lab, kind="stable")  # by piece, row-major within a piece
+    r2 = max(float(radius_cells), 0.0) ** 2 + _R2_EPS
+    seeds, reps = _leader_groups(
+        rows[order].astype(np.int64), cols[order].astype(np.int64), lab[order].astype(np.int64), r2
+    )
+    return [reps[j] for j in np.argsort(seeds[:, 0] * mask.shape[1] + seeds[:, 1], kind="stable")]
+
+
+@numba.njit(cache=True, nogil=True)
+def _leader_groups(
+    rows: np.ndarray, cols: np.ndarray, lab: np.ndarray, r2: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Leader clustering of cells sorted by piece label (row-major within a piece).
+
+    Returns ``(seeds, reps)``, int64 ``(g, 2)`` each: every group's seed cell and its
+    representative (the member nearest to the members' mean; the first of equals).
+    """
+    n = rows.shape[0]
+    group = np.full(n, -1, dtype=np.int64)
+    seeds = np.empty((n, 2), dtype=np.int64)
+    reps = np.empty((n, 2), dtype=np.int64)
+    g = 0
+    start = 0
+    while start < n:
+        end = start
+        while end < n and lab[end] == lab[start]:
+            end += 1
+        for i in range(start, end):
+            if group[i] >= 0:
+                continue
+            sr, sc = rows[i], cols[i]
+            cnt = 0
+            mr = 0.0
+            mc = 0.0
+            for j in range(i, end):
+                if group[j] < 0 and (rows[j] - sr) ** 2 + (cols[j] - sc) ** 2 <= r2:
+                    group[j] = g
+                    cnt += 1
+                    mr += rows[j]
+                    mc += cols[j]
+            mr /= cnt
+            mc /= cnt
+            best = np.inf
+            for j in range(i, end):
+                if group[j] == g:
+                    d = (rows[j] - mr) ** 2 + (cols[j] - mc) ** 2  # Eq. 3
+                    if d < best:
+                        best = d
+                        reps[g, 0] = rows[j]
+                        reps[g, 1] = cols[j]
+            seeds[g, 0] = sr
+            seeds[g, 1] = sc
+            g += 1
+        start = end
+    return seeds[:g], reps[:g]
+
+
+# --------------------------------------------------------------------------- masks, goals
+
+
+def known_space_mask(
+    tristate: np.ndarray, traversable: np.ndarray, resolution: float, robot_radius_m: float
+) -> np.ndarray:
+    """The cells of ``traversable`` where the robot's disc cannot touch an unknown cell.
+
+    ``tristate`` int8 and ``traversable`` bool are ``(rows, cols)``; metres for the radius.
+    A robot driving a straight segment through traversable cells keeps its centre within
+    half a cell diagonal of some cell's centre, so a cell qualifies when every unknown
+    cell's square (and the outside of the grid) lies at least ``robot_radius_m +
+    resolution / sqrt(2)`` from its centre. Under exact odometry, such paths never touch a
+    wall the map has not seen.
+    """
+    need = (robot_radius_m + resolution / math.sqrt(2.0)) / resolution + 0.5
+    known = np.zeros((tristate.shape[0] + 2, tristate.shape[1] + 2), dtype=np.uint8)
+    known[1:-1, 1:-1] = tristate != UNKNOWN  # the zero border: outside is unknown
+    d = cv2.distanceTransform(known, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    return np.ascontiguousarray(traversable & (d >= need))
+
+
+def approach_cell(
+    dist: np.ndarray,
+    free: np.ndarray,
+    goal: tuple[int, int],
+    radius_cells: float,
+    blocked: np.ndarray | None = None,
+) -> tuple[int, int] | None:
+    """:func:`~explore_slam.navigation.reachable_goal` on a window around ``goal``.
+
+    The reachable cell (finite ``dist``, not ``blocked``) nearest to ``goal`` through
+    ``free`` cells (8-connected path length, at most ``radius_cells``); ties go to the
+    smaller ``dist``. ``dist`` float64, ``free`` and ``blocked`` bool, all ``(rows, cols)``;
+    cells ``(row, col)``. A free-space path of length ``<= radius_cells`` never leaves the
+    square of half-side ``floor(radius_cells)`` around the goal, so the window gives
+    exactly the whole-grid answer at a cost independent of the map's size.
+    """
+    rows, cols = dist.shape
+    gr, gc = int(goal[0]), int(goal[1])
+    reach = math.floor(max(radius_cells, 0.0)) + 1
+    r0, r1 = max(0, gr - reach), min(rows, gr + reach + 1)
+    c0, c1 = max(0, gc - reach), min(cols, gc + reach + 1)
+    if r0 >= r1 or c0 >= c1:
+        return None
+    sub = dist[r0:r1, c0:c1]
+    if blocked is not None:
+        sub = np.where(blocked[r0:r1, c0:c1], np.inf, sub)
+    if not np.isfinite(sub).any():
+        return None
+    cell = reachable_goal(sub, free[r0:r1, c0:c1], (gr - r0, gc - c0), radius_cells)
+    if cell is None:
+        return None
+    return cell[0] + r0, cell[1] + c0
+
+
+def _known_box(tri: np.ndarray, pad: int) -> tuple[int, int, int, int]:
+    """Half-open ``(r0, r1, c0, c1)``: the known cells' bounding box grown by ``pad`` cells,
+    clipped to the grid (the whole grid if nothing is known)."""
+    x, y, w, h = cv2.boundingRect((tri != UNKNOWN).view(np.uint8))
+    rows, cols = tri.shape
+    if w == 0 or h == 0:
+        return 0, rows, 0, cols
+    return max(y - pad, 0), min(y + h + pad, rows), max(x - pad, 0), min(x + w + pad, cols)
+
+
+@dataclass(frozen=True)
+class Choice:
+    """One representative's goal: where the robot would stop and the path length there."""
+
+    rep: tuple[int, int]
+    """The representative cell ``(row, col)``."""
+    goal: tuple[int, int]
+    """The goal cell ``(row, col)``: reachable, nearest to ``rep`` through free space."""
+    cost_cells: float
+    """Path length from the robot to ``goal`` on the field, cells."""
+
+
+# --------------------------------------------------------------------------- strategy
 
 
 class ShortestFrontierStrategy(Strategy):
-    """Single global map, nearest frontier by path length (planner ``sf``)."""
+    """Single global map, nearest frontier by path length (planner ``sf``, Sec. 5.2)."""
 
     name = "sf"
 
@@ -82,18 +270,31 @@ class ShortestFrontierStrategy(Strategy):
         self.cfg = config
         self.res = float(config.grid.resolution_m)
         half = config.sensor.max_range_m + _GROW_MARGIN_M
-        self.map = OccupancyGrid.empty(GridFrame.around((0.0, 0.0), half, self.res), config.grid)
+        frame = GridFrame.around((0.0, 0.0), half, self.res)
+        # The grid's lower-left corner as integer cell indices: origin = index * resolution.
+        self._corner = (round(frame.origin[0] / self.res), round(frame.origin[1] / self.res))
+        self.map = OccupancyGrid.empty(frame, config.grid)
+        """The global map, in the estimate frame (the start pose's frame)."""
         self.pose = gtsam.Pose2()
+        """The current odometry estimate (estimate frame)."""
         self._estimates: list[gtsam.Pose2] = []
         self._scans: list[Scan] = []
-        self._visited_goals: list[tuple[float, float]] = []
-        self._n_goals = 0
+        self._goals_xy: list[tuple[float, float]] = []
         self.last_frontier: np.ndarray | None = None
+        """Frontier cells of the last decision, bool, the shape of :attr:`map` then."""
         self.last_representatives: list[tuple[float, float]] = []
+        """Representatives of the last decision, metres (estimate frame)."""
+        self.last_field: np.ndarray | None = None
+        """The Dijkstra field (cells) from the robot of the last goal choice, over the window
+        of :attr:`map` that starts at :attr:`last_offset`."""
+        self.last_offset: tuple[int, int] = (0, 0)
+        """``(row, col)`` of :attr:`map` where :attr:`last_field`'s window starts."""
+        self.last_choice: Choice | None = None
+        """The last goal choice, in :attr:`last_field`'s window cells."""
 
     @property
     def n_nodes(self) -> int:
-        return self._n_goals
+        return len(self._goals_xy)
 
     def arrival_estimates(self) -> list[gtsam.Pose2]:
         return list(self._estimates)
@@ -115,84 +316,206 @@ class ShortestFrontierStrategy(Strategy):
         self._estimates.append(self.pose)
         self._scans.append(scan)
         info = Arrival(kind="start" if odometry is None else "goal")
-        self._grow_to(self.pose.x(), self.pose.y(), self.cfg.sensor.max_range_m + 1.0)
+        self.grow_to(self.pose.x(), self.pose.y(), self.cfg.sensor.max_range_m + 1.0)
         integrate(self.map, self.pose, scan, self.cfg.grid)
         return self._decide(info), info
 
-    def _grow_to(self, x: float, y: float, reach: float) -> None:
-        """Enlarge the global grid (keeping cell alignment) so it covers (x, y) +- reach."""
+    def grow_to(self, x: float, y: float, reach: float) -> None:
+        """Enlarge the global grid so it covers ``(x, y) +- reach`` (metres, estimate frame).
+
+        The grid grows by whole cells on each side (plus a margin), so every existing
+        cell keeps its metric position and its log-odds; new cells are unknown. The
+        origin is always an integer number of cells, so no rounding drifts in.
+        """
         xmin, ymin, xmax, ymax = self.map.frame.extent
         if x - reach >= xmin and x + reach <= xmax and y - reach >= ymin and y + reach <= ymax:
             return
-        res = self.res
-        grow = _GROW_MARGIN_M
-        nxmin = min(xmin, x - reach - grow)
-        nymin = min(ymin, y - reach - grow)
-        nxmax = max(xmax, x + reach + grow)
-        nymax = max(ymax, y + reach + grow)
-        dc0 = int(math.ceil((xmin - nxmin) / res))
-        dr0 = int(math.ceil((ymin - nymin) / res))
-        dc1 = int(math.ceil((nxmax - xmax) / res))
-        dr1 = int(math.ceil((nymax - ymax) / res))
+        res, grow = self.res, _GROW_MARGIN_M
         rows, cols = self.map.shape
+        # Cells to add on each side: none where the grid already reaches, else up to the
+        # needed extent plus the margin.
+        dc0 = math.ceil((xmin - (x - reach - grow)) / res) if x - reach < xmin else 0
+        dr0 = math.ceil((ymin - (y - reach - grow)) / res) if y - reach < ymin else 0
+        dc1 = math.ceil((x + reach + grow - xmax) / res) if x + reach > xmax else 0
+        dr1 = math.ceil((y + reach + grow - ymax) / res) if y + reach > ymax else 0
         new = np.zeros((rows + dr0 + dr1, cols + dc0 + dc1), dtype=np.float32)
         new[dr0 : dr0 + rows, dc0 : dc0 + cols] = self.map.logodds
-        origin = (self.map.frame.origin[0] - dc0 * res, self.map.frame.origin[1] - dr0 * res)
-        frame = GridFrame(res, origin, (new.shape[0], new.shape[1]))
+        self._corner = (self._corner[0] - dc0, self._corner[1] - dr0)
+        origin = (self._corner[0] * res, self._corner[1] * res)
+        frame = GridFrame(res, origin, (int(new.shape[0]), int(new.shape[1])))
         self.map = OccupancyGrid(new, frame, self.cfg.grid)
+
+    # -------------------------------------------------------------- decision
+    def blocked_cells(self, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """Cells within ``sf.rescan_radius_m`` of a scan position or an earlier goal.
+
+        Bool ``(r1 - r0, c1 - c0)`` over ``window = (r0, r1, c0, c1)`` (half-open cells of
+        :attr:`map`; default the whole map). Distances between cell centres.
+        """
+        rows, cols = self.map.shape
+        r0, r1, c0, c1 = window if window is not None else (0, rows, 0, cols)
+        out = np.zeros((r1 - r0, c1 - c0), dtype=bool)
+        pts = [(p.x(), p.y()) for p in self._estimates] + self._goals_xy
+        rad = self.cfg.sf.rescan_radius_m / self.res
+        if rad <= 0.0 or not pts:
+            return out
+        cells = self.map.frame.xy_to_cell(np.asarray(pts, dtype=float)) - (r0, c0)
+        k = math.floor(rad)
+        dr, dc = np.mgrid[-k : k + 1, -k : k + 1]
+        disc = dr**2 + dc**2 <= rad * rad + 1e-9
+        h, w = out.shape
+        for r, c in cells:
+            a0, a1, b0, b1 = max(r - k, 0), min(r + k + 1, h), max(c - k, 0), min(c + k + 1, w)
+            if a0 < a1 and b0 < b1:
+                out[a0:a1, b0:b1] |= disc[a0 - r + k : a1 - r + k, b0 - c + k : b1 - c + k]
+        return out
+
+    def _goal_of(
+        self, rep: tuple[int, int], dist: np.ndarray, free: np.ndarray, blocked: np.ndarray | None
+    ) -> tuple[int, int] | None:
+        """The goal cell for one representative: :func:`approach_cell` within
+        ``navigation.goal_tolerance_m``, else within ``fallback_goal_tolerance_m``."""
+        nav = self.cfg.navigation
+        tol = nav.goal_tolerance_m / self.res
+        goal = approach_cell(dist, free, rep, tol, blocked)
+        wide = nav.fallback_goal_tolerance_m / self.res
+        if goal is None and wide > tol:
+            goal = approach_cell(dist, free, rep, wide, blocked)
+        return goal
+
+    def choices(
+        self,
+        reps: list[np.ndarray],
+        dist: np.ndarray,
+        free: np.ndarray,
+        blocked: np.ndarray | None = None,
+    ) -> list[Choice]:
+        """Every representative's goal and path length on the field ``dist`` (cells).
+
+        ``reps`` are cells ``(row, col)`` of the arrays ``dist`` (float64), ``free`` and
+        ``blocked`` (bool, all the same shape). Representatives without a goal are left
+        out; the order is that of ``reps``.
+        """
+        out = []
+        for rep in reps:
+            rc = (int(rep[0]), int(rep[1]))
+            goal = self._goal_of(rc, dist, free, blocked)
+            if goal is not None:
+                out.append(Choice(rc, goal, float(dist[goal])))
+        return out
+
+    def nearest(
+        self,
+        reps: list[np.ndarray],
+        dist: np.ndarray,
+        free: np.ndarray,
+        blocked: np.ndarray | None = None,
+    ) -> Choice | None:
+        """The choice of :meth:`choices` with the smallest path length (the first of equals).
+
+        Branch and bound, with the same answer: a goal lies in the square of half-side
+        ``floor(fallback radius) + 1`` around its representative, so the smallest finite
+        ``dist`` there bounds its path length from below; representatives are tried in
+        order of that bound until it exceeds the best length found.
+        """
+        if not reps:
+            return None
+        nav = self.cfg.navigation
+        radius = max(nav.goal_tolerance_m, nav.fallback_goal_tolerance_m) / self.res
+        reach = math.floor(radius) + 1
+        field = dist if blocked is None else np.where(blocked, np.inf, dist)
+        bounds = np.empty(len(reps))
+        for j, rep in enumerate(reps):
+            r, c = int(rep[0]), int(rep[1])
+            win = field[max(r - reach, 0) : r + reach + 1, max(c - reach, 0) : c + reach + 1]
+            bounds[j] = win.min() if win.size else np.inf
+        best: tuple[float, int, Choice] | None = None
+        for j in np.argsort(bounds, kind="stable"):
+            if not np.isfinite(bounds[j]) or (best is not None and bounds[j] > best[0]):
+                break
+            rc = (int(reps[j][0]), int(reps[j][1]))
+            goal = self._goal_of(rc, dist, free, blocked)
+            if goal is None:
+                continue
+            key = (float(dist[goal]), int(j))
+            if best is None or key < (best[0], best[1]):
+                best = (key[0], key[1], Choice(rc, goal, key[0]))
+        return None if best is None else best[2]
+
+    def _tiers(self, tri: np.ndarray) -> Iterator[tuple[str, np.ndarray]]:
+        """The masks to plan on, most cautious first; each is built only if the last one
+        reached no frontier. ``tri`` is the global map's tri-state."""
+        radius = self.cfg.motion.robot_radius_m
+        nav = self.cfg.navigation
+        trav = traversable_mask(tri, self.res, radius, nav)
+        if self.cfg.sf.avoid_unknown:
+            yield "known space", known_space_mask(tri, trav, self.res, radius)
+        yield "traversable", trav
+        if nav.clearance_margin_m > 0.0:
+            # A passage narrowed by a misplaced wall (odometry drift) may still let the
+            # robot's disc through without the margin.
+            tight = nav.model_copy(update={"clearance_margin_m": 0.0})
+            yield "no margin", traversable_mask(tri, self.res, radius, tight)
 
     def _decide(self, info: Arrival) -> Decision:
         grid = self.map
         frame = grid.frame
+        here = self.pose
         mask = frontier_cells(grid, self.cfg.frontier)
         self.last_frontier = mask
         info.n_frontier_cells = int(mask.sum())
         reps = group_representatives(mask, self.cfg.sf.group_radius_m / self.res)
         info.n_segments = len(reps)
-        here = self.pose
+        self.last_representatives = [
+            (float(p[0]), float(p[1])) for p in frame.cell_to_xy(np.asarray(reps).reshape(-1, 2))
+        ]
+        self.last_field, self.last_offset, self.last_choice = None, (0, 0), None
         if not reps:
             return Decision(DONE, departure=here, reason="no frontier left")
-        trav = traversable_mask(
-            grid.tristate(), self.res, self.cfg.motion.robot_radius_m, self.cfg.navigation
-        )
-        start_rc = frame.xy_to_cell(np.array([[here.x(), here.y()]]))[0]
-        dist = distance_field(
-            trav, (int(start_rc[0]), int(start_rc[1])), snap_radius_cells=START_SNAP_M / self.res
-        )
-        tol_cells = self.cfg.navigation.goal_tolerance_m / self.res
-        skip_m = max(self.cfg.navigation.goal_tolerance_m, self.cfg.sf.group_radius_m)
-        best: tuple[float, tuple[int, int], np.ndarray] | None = None
-        self.last_representatives = []
-        for rep in reps:
-            xy = frame.cell_to_xy(rep[None])[0]
-            self.last_representatives.append((float(xy[0]), float(xy[1])))
-            if _attempts(xy, self._visited_goals, skip_m) >= _MAX_ATTEMPTS:
-                continue
-            goal = nearest_reachable(dist, (int(rep[0]), int(rep[1])), tol_cells)
-            if goal is None:
-                continue
-            cost = float(dist[goal])
-            if best is None or cost < best[0]:
-                best = (cost, goal, xy)
-        if best is None:
+
+        # Plan over the bounding box of the known cells (plus a ring of unknown ones): every
+        # free cell lies inside it, and unknown beyond it changes no mask, so the result is
+        # that of the whole map, without the cost of the never-seen margin.
+        tri_full = grid.tristate()
+        box = _known_box(tri_full, pad=2)
+        r0, r1, c0, c1 = box
+        tri = tri_full[r0:r1, c0:c1]
+        free = tri == FREE
+        blocked = self.blocked_cells(box)
+        off = np.array([r0, c0], dtype=np.int64)
+        sub_reps = [rep - off for rep in reps]
+        start = frame.xy_to_cell(np.array([[here.x(), here.y()]]))[0] - off
+        start_rc = (int(start[0]), int(start[1]))
+        snap = START_SNAP_M / self.res
+        found = None
+        for tier, nav_mask in self._tiers(tri):
+            field = distance_field(nav_mask, start_rc, snap_radius_cells=snap)
+            choice = self.nearest(sub_reps, field, free, blocked)
+            if choice is not None:
+                found = (tier, nav_mask, field, choice)
+                break
+        if found is None:
             return Decision(DONE, departure=here, reason="no reachable frontier left")
-        cost, goal, rep_xy = best
-        cells = extract_path(dist, goal)
-        way = simplify(cells, trav)
-        pts = frame.cell_to_xy(way)
-        pts[0] = (here.x(), here.y())
-        self._visited_goals.append((float(rep_xy[0]), float(rep_xy[1])))
-        self._n_goals += 1
+        tier, mask_nav, dist, best = found
+        if tier != "known space":
+            log.debug("no frontier reachable through known space; planned on '%s'", tier)
+        self.last_field, self.last_offset, self.last_choice = dist, (r0, c0), best
+        info.extra["tier"] = tier
+        cells = extract_path(dist, best.goal)
+        way = simplify(cells, mask_nav)
+        pts = frame.cell_to_xy(way + off)
+        if (int(cells[0, 0]), int(cells[0, 1])) == start_rc:
+            pts[0] = (here.x(), here.y())  # the robot stands in the field's source cell
+        else:  # snapped: first the straight hop to the nearest traversable cell
+            pts = np.vstack([[here.x(), here.y()], pts])
+        goal_xy = (float(pts[-1][0]), float(pts[-1][1]))
+        self._goals_xy.append(goal_xy)
+        length = best.cost_cells * self.res  # includes the hop off a snapped start
         return Decision(
             GOAL,
             waypoints=pts,
             departure=here,
-            goal_xy=(float(pts[-1][0]), float(pts[-1][1])),
-            path_length_m=cost * self.res,
+            goal_xy=goal_xy,
+            path_length_m=length,
             reason="nearest frontier",
         )
-
-
-def _attempts(xy: np.ndarray, points: list[tuple[float, float]], radius: float) -> int:
-    """How many earlier goals lie within ``radius`` of ``xy``."""
-    return sum(1 for px, py in points if math.hypot(xy[0] - px, xy[1] - py) < radius)
