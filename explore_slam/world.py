@@ -229,7 +229,7 @@ def world_from_meta(meta: dict[str, Any], path: Path) -> World:
     image_path = (path.parent / image_name).resolve()
     if not image_path.is_file():
         raise WorldError(f"world file {path}: image not found: {image_path}")
-    img = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
+    img = _read_image(image_path)
     if img is None or img.size == 0:
         raise WorldError(f"world file {path}: cannot read image {image_path} (not a PGM or PNG?)")
     occupied = _classify(img, bool(negate), occ_t, free_t, mode)
@@ -251,6 +251,20 @@ def world_from_meta(meta: dict[str, Any], path: Path) -> World:
         except WorldError as exc:
             raise WorldError(f"world file {path}: start {i}: {exc}") from None
     return world
+
+
+def _read_image(path: Path) -> np.ndarray | None:
+    """``cv2.imread`` with OpenCV's own logging silenced: a truncated or corrupt image makes
+    OpenCV print its error to stderr from C++, besides returning ``None`` (reported here)."""
+    cv_log = getattr(getattr(cv2, "utils", None), "logging", None)
+    if cv_log is None:  # pragma: no cover - OpenCV builds without the logging module
+        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    level = cv_log.getLogLevel()
+    cv_log.setLogLevel(cv_log.LOG_LEVEL_SILENT)
+    try:
+        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    finally:
+        cv_log.setLogLevel(level)
 
 
 def _classify(img: np.ndarray, negate: bool, occ_t: float, free_t: float, mode: str) -> np.ndarray:
