@@ -53,6 +53,12 @@ class Atlas:
         self.frame_pose: dict[int, gtsam.Pose2] = {}
         """Pose of each map's frame in the estimate (start) frame."""
         self._next_map = 1
+        # Where every node is (estimate frame) and how far its grid reaches from it, as
+        # arrays, so finding the nodes near the robot costs no Python loop over the map.
+        self._ids: list[int] = []
+        self._index: dict[int, int] = {}
+        self._xy = np.zeros((0, 2))
+        self._reach = np.zeros(0)
 
     # ------------------------------------------------------------- building
     def add_node(
@@ -77,6 +83,13 @@ class Atlas:
         self.maps[map_id] = LocalMap(map_id, node_id, {node_id: gtsam.Pose2()})
         self.node_map[node_id] = map_id
         self.frame_pose[map_id] = estimate
+        xmin, ymin, xmax, ymax = grid.frame.extent
+        gp = self.grid_poses[node_id]
+        corners = [gp.transformFrom(gtsam.Point2(x, y)) for x in (xmin, xmax) for y in (ymin, ymax)]
+        self._index[node_id] = len(self._ids)
+        self._ids.append(node_id)
+        self._xy = np.vstack([self._xy, [[estimate.x(), estimate.y()]]])
+        self._reach = np.append(self._reach, max(float(np.hypot(*c)) for c in corners))
         return map_id
 
     def map_of(self, node_id: int) -> LocalMap:
@@ -111,6 +124,7 @@ class Atlas:
             for k, pose_mi_k in mi.poses.items():
                 m1.poses[k] = tr.compose(pose_mi_k)
                 self.node_map[k] = m1.id
+                self._place(k)
             del self.maps[mi_id]
             del self.frame_pose[mi_id]
         return m1.id
@@ -130,6 +144,11 @@ class Atlas:
                 est = estimates.get(k)
                 if est is not None:
                     m.poses[k] = ref_inv.compose(est)
+                self._place(k)
+
+    def _place(self, node_id: int) -> None:
+        est = self.estimate(node_id)
+        self._xy[self._index[node_id]] = (est.x(), est.y())
 
     # ------------------------------------------------------------ rendering
     def members_near(
@@ -139,19 +158,24 @@ class Atlas:
 
         Returns ``(node, pose of the node in the estimate frame)`` pairs, sorted by node id.
         """
-        out = []
-        cx, cy = center.x(), center.y()
-        for mid in sorted(set(map_ids)):
-            m = self.maps[mid]
-            fp = self.frame_pose[mid]
-            for k, pk in m.poses.items():
-                g = fp.compose(pk)
-                xmin, ymin, xmax, ymax = self.grids[k].frame.extent
-                reach = math.hypot(max(-xmin, xmax), max(-ymin, ymax))
-                if math.hypot(g.x() - cx, g.y() - cy) <= radius_m + reach:
-                    out.append((k, g))
-        out.sort(key=lambda t: t[0])
-        return out
+        wanted = set(map_ids)
+        return [
+            (k, self.estimate(k))
+            for k in self.nodes_near(center, radius_m)
+            if self.node_map[k] in wanted
+        ]
+
+    def nodes_near(self, center: gtsam.Pose2, radius_m: float) -> list[int]:
+        """Nodes (sorted) whose grids may reach within ``radius_m`` of ``center``'s position."""
+        if not self._ids:
+            return []
+        d = np.hypot(self._xy[:, 0] - center.x(), self._xy[:, 1] - center.y())
+        idx = np.flatnonzero(d <= radius_m + self._reach)
+        return sorted(self._ids[i] for i in idx)
+
+    def maps_near(self, center: gtsam.Pose2, radius_m: float) -> set[int]:
+        """Maps with a member whose grid may reach within ``radius_m`` of ``center``."""
+        return {self.node_map[k] for k in self.nodes_near(center, radius_m)}
 
     def render(
         self, placed: list[tuple[int, gtsam.Pose2]], frame_pose: gtsam.Pose2, window: GridFrame
