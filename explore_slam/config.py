@@ -87,8 +87,9 @@ class FrontierConfig(_Section):
     """Side of the square window W of Eq. 2, in cells (odd)."""
     entropy_tolerance: float = Field(6.0, ge=0.0)
     """Minimum window entropy sum H of Eq. 2, in bits, for an edge cell to be a frontier."""
-    bin_deg: float = Field(5.0, gt=0.0, le=90.0)
-    """Width of one bin of the polar histogram, in degrees."""
+    bin_deg: float = Field(10.0, gt=0.0, le=90.0)
+    """Width of one bin of the polar histogram, in degrees (the paper gives none; 10 bridges
+    the narrow shadows of posts and door jambs, which 5 splits into extra segments)."""
     max_segment_deg: float = Field(120.0, gt=0.0, le=360.0)
     """Segments wider than this are split into ceil(dtheta / max) parts (Fig. 4), degrees."""
     min_segment_cells: int = Field(3, ge=1)

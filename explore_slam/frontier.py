@@ -53,9 +53,11 @@ from explore_slam.grid import GridFrame, OccupancyGrid, entropy_of_logodds
 __all__ = [
     "FrontierResult",
     "Segment",
+    "context_cells",
     "cross_check",
     "detect_frontiers",
     "frontier_cells",
+    "lattice_offset",
     "segment_frontiers",
 ]
 
@@ -379,6 +381,33 @@ def _segment_cells(
 
 
 # ---------------------------------------------------------------------------- pipeline
+def context_cells(config: FrontierConfig) -> int:
+    """Cells beyond a region that steps 1-2 read: a map rendered this much larger than a
+    grid gives, inside the grid, exactly the frontier of the larger map."""
+    return _margin(config)
+
+
+def lattice_offset(inner: GridFrame, outer: GridFrame) -> tuple[int, int]:
+    """``(rows, cols)`` of ``inner``'s cell (0, 0) in ``outer``: same resolution, cell-aligned
+    origins, and ``outer`` covering ``inner``; otherwise ``ValueError``."""
+    res = inner.resolution
+    if not math.isclose(outer.resolution, res, rel_tol=1e-9):
+        raise ValueError(f"frames differ in resolution: {inner} vs {outer}")
+    fc = (inner.origin[0] - outer.origin[0]) / res
+    fr = (inner.origin[1] - outer.origin[1]) / res
+    dr, dc = round(fr), round(fc)
+    if abs(fr - dr) > 1e-6 or abs(fc - dc) > 1e-6:
+        raise ValueError(f"frames are not on one cell lattice: {inner} vs {outer}")
+    if (
+        dr < 0
+        or dc < 0
+        or dr + inner.shape[0] > outer.shape[0]
+        or dc + inner.shape[1] > outer.shape[1]
+    ):
+        raise ValueError(f"frame {outer} does not cover {inner}")
+    return dr, dc
+
+
 def detect_frontiers(
     current: OccupancyGrid,
     robot_xy: tuple[float, float],
@@ -388,13 +417,15 @@ def detect_frontiers(
     """The whole sec. 3.1 pipeline on the current local map (steps 1-7).
 
     ``robot_xy`` is the robot's metric ``(x, y)`` in ``current``'s frame. ``merged`` (optional)
-    is the merge of the current, parent and previous maps in the SAME frame as ``current``;
-    without it there is no cross-check (``n_dropped_cross_check == 0``).
+    is the merge of the current, parent and previous maps in the same frame as ``current``,
+    over ``current``'s frame or a larger one on the same cell lattice (see
+    :func:`lattice_offset`): the margin lets the merged map's frontier test see what the
+    other maps know just beyond ``current``'s border. Without it there is no cross-check
+    (``n_dropped_cross_check == 0``).
     """
-    if merged is not None and merged.frame != current.frame:
-        raise ValueError(
-            f"detect_frontiers: merged frame {merged.frame} != current frame {current.frame}"
-        )
+    off = (0, 0)
+    if merged is not None:
+        off = lattice_offset(current.frame, merged.frame)
     crop = _detect(current, config, None)
     n_frontier = int(np.count_nonzero(crop.frontier))
     kept = crop.frontier
@@ -404,7 +435,13 @@ def detect_frontiers(
         assert roi is not None
         r0, r1, c0, c1 = roi
         roi_grid = (r0 + crop.r0, r1 + crop.r0, c0 + crop.c0, c1 + crop.c0)
-        kept = kept[r0:r1, c0:c1] & _detect(merged, config, roi_grid).frontier
+        roi_merged = (
+            roi_grid[0] + off[0],
+            roi_grid[1] + off[0],
+            roi_grid[2] + off[1],
+            roi_grid[3] + off[1],
+        )
+        kept = kept[r0:r1, c0:c1] & _detect(merged, config, roi_merged).frontier
         kept_r0, kept_c0 = roi_grid[0], roi_grid[2]
     else:
         kept_r0, kept_c0 = crop.r0, crop.c0

@@ -115,9 +115,14 @@ _N_BUCKETS = 4
 
 @numba.njit(cache=True, nogil=True)
 def _dijkstra(
-    trav: np.ndarray, start: int, start_cost: float, max_cost: float, dist: np.ndarray
+    trav: np.ndarray,
+    starts: np.ndarray,
+    start_costs: np.ndarray,
+    max_cost: float,
+    dist: np.ndarray,
 ) -> None:
-    """8-connected Dijkstra from flat cell index ``start`` with initial cost ``start_cost``.
+    """8-connected Dijkstra from the flat cell indices ``starts`` (int64 ``(k,)``) with the
+    initial costs ``start_costs`` (float64 ``(k,)``, each below the smallest plus one).
 
     ``trav`` bool and ``dist`` float64 are C-contiguous ``(rows, cols)``; ``dist`` comes
     prefilled with inf and is written in place (cells). A diagonal step needs both side
@@ -134,14 +139,23 @@ def _dijkstra(
     t = trav.ravel()
     d = dist.ravel()
     cap = 1024
+    while cap < 2 * starts.shape[0] + 16:
+        cap *= 2
     buckets = np.empty((_N_BUCKETS, cap), dtype=np.int64)
     counts = np.zeros(_N_BUCKETS, dtype=np.int64)
     done = np.zeros(rows * cols, dtype=np.bool_)
-    d[start] = start_cost
-    k = int(start_cost)
-    buckets[k & 3, 0] = start
-    counts[k & 3] = 1
-    pending = 1
+    if starts.shape[0] == 0:
+        return
+    k = int(start_costs.min())
+    pending = 0
+    for j in range(starts.shape[0]):
+        u = starts[j]
+        if start_costs[j] < d[u]:
+            d[u] = start_costs[j]
+            bb = int(start_costs[j]) & 3
+            buckets[bb, counts[bb]] = u
+            counts[bb] += 1
+            pending += 1
     sq2 = math.sqrt(2.0)
     while pending > 0:
         b = k & 3
@@ -271,7 +285,39 @@ def distance_field(
     (sr, sc), hop = snapped
     if hop > max_cost_cells:
         return dist
-    _dijkstra(trav, sr * trav.shape[1] + sc, hop, float(max_cost_cells), dist)
+    _dijkstra(
+        trav,
+        np.array([sr * trav.shape[1] + sc], dtype=np.int64),
+        np.array([hop], dtype=np.float64),
+        float(max_cost_cells),
+        dist,
+    )
+    return dist
+
+
+def free_distance(
+    free: np.ndarray, sources: np.ndarray, max_cost_cells: float = math.inf
+) -> np.ndarray:
+    """Shortest 8-connected lengths over ``free`` cells from the nearest of ``sources``.
+
+    ``free`` is bool ``(rows, cols)``; ``sources`` is int ``(k, 2)`` ``[row, col]`` (cells
+    outside the grid or not free are ignored). Returns float64 ``(rows, cols)`` in cells,
+    ``inf`` beyond ``max_cost_cells`` or where no source connects; steps as in
+    :func:`distance_field` (no corner cutting), all sources at distance 0.
+    """
+    fr = np.ascontiguousarray(free, dtype=np.bool_)
+    if fr.ndim != 2:
+        raise ValueError(f"free must be 2-D, got shape {fr.shape}")
+    dist = np.full(fr.shape, np.inf, dtype=np.float64)
+    src = np.asarray(sources, dtype=np.int64).reshape(-1, 2)
+    rows, cols = fr.shape
+    ok = (src[:, 0] >= 0) & (src[:, 0] < rows) & (src[:, 1] >= 0) & (src[:, 1] < cols)
+    src = src[ok]
+    src = src[fr[src[:, 0], src[:, 1]]]
+    if len(src) == 0 or max_cost_cells < 0.0:
+        return dist
+    flat = np.unique(src[:, 0] * cols + src[:, 1])
+    _dijkstra(fr, flat, np.zeros(len(flat)), float(max_cost_cells), dist)
     return dist
 
 
@@ -501,7 +547,24 @@ def reachable_goal(
     r, c = goal
     if not (0 <= r < rows and 0 <= c < cols) or not free[r, c]:
         return nearest_reachable(dist, goal, radius_cells)
-    to_goal = distance_field(free, goal, max_cost_cells=radius_cells, snap_radius_cells=0.0)
+    return reachable_near(dist, free, np.array([goal]), radius_cells)
+
+
+def reachable_near(
+    dist: np.ndarray,
+    free: np.ndarray,
+    cells: np.ndarray,
+    radius_cells: float,
+) -> tuple[int, int] | None:
+    """The reachable cell nearest to any of ``cells`` through known-free space.
+
+    ``dist`` is the robot's field (:func:`distance_field`), ``free`` bool ``(rows, cols)``,
+    ``cells`` int ``(k, 2)`` ``[row, col]`` (those not free are ignored). The distance to
+    the cells is :func:`free_distance`, at most ``radius_cells``; ties go to the smaller
+    ``dist``. ``None`` if no reachable cell is that close.
+    """
+    cols = free.shape[1]
+    to_goal = free_distance(free, cells, max_cost_cells=radius_cells)
     cand = np.isfinite(to_goal) & np.isfinite(dist)
     if not cand.any():
         return None
@@ -520,17 +583,29 @@ def _path_to(
     goal_xy: tuple[float, float],
     config: NavigationConfig,
     free: np.ndarray | None = None,
+    region_xy: np.ndarray | None = None,
 ) -> Path | None:
     goal_cell = grid.frame.xy_to_cell(np.asarray(goal_xy, dtype=float))[0]
     goal = (int(goal_cell[0]), int(goal_cell[1]))
     if free is None:
         free = grid.free_mask()
-    goal_rc = reachable_goal(dist, free, goal, config.goal_tolerance_m / grid.resolution)
-    if goal_rc is None and config.fallback_goal_tolerance_m > config.goal_tolerance_m:
-        # A frontier seen only at a slant may lie too far from traversable space; getting
-        # within the wider tolerance still reveals more of it.
-        radius = config.fallback_goal_tolerance_m / grid.resolution
+    region = None
+    if region_xy is not None and len(region_xy):
+        region = grid.frame.xy_to_cell(np.asarray(region_xy, dtype=float).reshape(-1, 2))
+    # Goal stages, nearest first: the goal within the tolerance; any cell of its region
+    # (a frontier segment) within it; then the same within the wider fallback tolerance.
+    # A frontier seen through a door at a slant is a thin strip whose representative can
+    # lie far inside the room while the strip's own cells reach back to the door.
+    radii = [config.goal_tolerance_m / grid.resolution]
+    if config.fallback_goal_tolerance_m > config.goal_tolerance_m:
+        radii.append(config.fallback_goal_tolerance_m / grid.resolution)
+    goal_rc = None
+    for radius in radii:
         goal_rc = reachable_goal(dist, free, goal, radius)
+        if goal_rc is None and region is not None:
+            goal_rc = reachable_near(dist, free, region, radius)
+        if goal_rc is not None:
+            break
     if goal_rc is None:
         return None
     cells = extract_path(dist, goal_rc)
@@ -571,16 +646,20 @@ def plan(
     robot_radius_m: float,
     config: NavigationConfig,
     traversable: np.ndarray | None = None,
+    region_xy: np.ndarray | None = None,
 ) -> Path | None:
     """The shortest collision-free path from ``start_xy`` to ``goal_xy`` (metres, grid frame).
 
     Uses ``traversable`` (bool, the grid's shape) if given, else
     :func:`traversable_mask` of the grid's tri-state for a disc of ``robot_radius_m``.
-    The goal cell reached is the reachable cell nearest to the goal within
-    ``config.goal_tolerance_m``. ``None`` when no such cell is reachable.
+    The goal cell reached is the reachable cell nearest to the goal through known-free
+    space within ``config.goal_tolerance_m``; failing that, the one nearest to any point
+    of ``region_xy`` (``(k, 2)`` metres, grid frame: the goal's frontier segment) within
+    it; failing both, the same within ``config.fallback_goal_tolerance_m``. ``None`` when
+    no such cell is reachable.
     """
     trav, dist, start_rc = _field(grid, start_xy, robot_radius_m, config, traversable)
-    return _path_to(grid, dist, trav, start_rc, goal_xy, config)
+    return _path_to(grid, dist, trav, start_rc, goal_xy, config, region_xy=region_xy)
 
 
 def plan_many(
@@ -589,12 +668,20 @@ def plan_many(
     goals_xy: list[tuple[float, float]],
     robot_radius_m: float,
     config: NavigationConfig,
+    regions_xy: list[np.ndarray | None] | None = None,
 ) -> list[Path | None]:
     """:func:`plan` to each of ``goals_xy`` from one start, sharing one mask and one field.
 
-    Returns one entry per goal, in order (``None`` where unreachable); used for the
-    predicted edges ``Edge-`` of all children at once (Table 1) and by the SF baseline.
+    ``regions_xy`` (optional, one entry per goal) are the goals' regions as in
+    :func:`plan`. Returns one entry per goal, in order (``None`` where unreachable); used
+    for the predicted edges ``Edge-`` of all children at once (Table 1).
     """
+    if regions_xy is not None and len(regions_xy) != len(goals_xy):
+        raise ValueError(f"{len(regions_xy)} regions for {len(goals_xy)} goals")
     trav, dist, start_rc = _field(grid, start_xy, robot_radius_m, config, None)
     free = grid.free_mask()
-    return [_path_to(grid, dist, trav, start_rc, g, config, free) for g in goals_xy]
+    regions = regions_xy if regions_xy is not None else [None] * len(goals_xy)
+    return [
+        _path_to(grid, dist, trav, start_rc, g, config, free, region)
+        for g, region in zip(goals_xy, regions, strict=True)
+    ]

@@ -19,9 +19,11 @@ from explore_slam.config import FrontierConfig
 from explore_slam.frontier import (
     FrontierResult,
     Segment,
+    context_cells,
     cross_check,
     detect_frontiers,
     frontier_cells,
+    lattice_offset,
     segment_frontiers,
 )
 from explore_slam.grid import GridFrame, OccupancyGrid, entropy_of_logodds
@@ -530,3 +532,70 @@ def test_segments_partition_the_kept_frontier(
     # Deterministic.
     again = detect_frontiers(grid, robot, cfg, merged=merged)
     assert [s.representative for s in again.segments] == [s.representative for s in res.segments]
+
+
+# --------------------------------------------------------------------------- larger merged maps
+def test_lattice_offset_known_answers_and_errors() -> None:
+    inner = GridFrame(RES, (1.0, 2.0), (10, 20))
+    assert lattice_offset(inner, inner) == (0, 0)
+    assert lattice_offset(inner, GridFrame(RES, (0.7, 1.5), (16, 24))) == (5, 3)
+    with pytest.raises(ValueError, match="lattice"):
+        lattice_offset(inner, GridFrame(RES, (0.75, 1.5), (16, 24)))
+    with pytest.raises(ValueError, match="resolution"):
+        lattice_offset(inner, GridFrame(0.05, (1.0, 2.0), (40, 80)))
+    with pytest.raises(ValueError, match="cover"):
+        lattice_offset(inner, GridFrame(RES, (0.7, 1.5), (16, 22)))
+    with pytest.raises(ValueError, match="cover"):
+        lattice_offset(inner, GridFrame(RES, (1.1, 2.0), (16, 24)))
+
+
+@settings(max_examples=100, deadline=None)
+@given(g=grids(), cfg=configs, cut=st.tuples(*(st.integers(0, 6) for _ in range(4))))
+def test_context_cells_margin_gives_the_larger_maps_frontier(
+    g: np.ndarray, cfg: FrontierConfig, cut: tuple[int, int, int, int]
+) -> None:
+    """A crop grown by context_cells has, inside the crop, the frontier of the whole grid."""
+    rows, cols = g.shape
+    r0, r1 = min(cut[0], rows - 1), max(rows - cut[1], min(cut[0], rows - 1) + 1)
+    c0, c1 = min(cut[2], cols - 1), max(cols - cut[3], min(cut[2], cols - 1) + 1)
+    pad = context_cells(cfg)
+    big = np.pad(g, pad, constant_values=UNK)  # outside the grid is unknown anyway
+    sub = big[r0 : r1 + 2 * pad, c0 : c1 + 2 * pad]
+    got = frontier_cells(grid_of(sub, 1.0), cfg)[pad:-pad, pad:-pad]
+    want = frontier_cells(grid_of(g, 1.0), cfg)[r0:r1, c0:c1]
+    assert np.array_equal(got, want)
+
+
+def test_larger_merged_map_drops_a_border_frontier_known_beyond() -> None:
+    """A cell on the current grid's border borders the unknown outside it; a merged map that
+    covers more and knows what lies beyond drops it, one that stops at the border cannot."""
+    g = np.full((30, 30), UNK)
+    g[10:20, 5:30] = FREE  # a free band running off the right border
+    g[9, 4:30] = OCC
+    g[20, 4:30] = OCC
+    g[9:21, 4] = OCC
+    current = grid_of(g)
+    robot = xy_of((15, 10))
+    cfg = FrontierConfig()
+    alone = detect_frontiers(current, robot, cfg)
+    assert cells_of(alone.mask) == {(r, 29) for r in range(11, 19)}
+    # Same frame, same knowledge: kept.
+    same = detect_frontiers(current, robot, cfg, merged=current.copy())
+    assert cells_of(same.mask) == cells_of(alone.mask)
+    # A merged map 6 cells larger on every side that knows the band is closed beyond.
+    m = np.full((42, 42), UNK)
+    m[6:36, 6:36] = g
+    m[15, 36:40] = OCC  # rows 9 + 6 and 20 + 6: the walls go on
+    m[26, 36:40] = OCC
+    m[16:26, 36:39] = FREE
+    m[15:27, 39] = OCC
+    merged = OccupancyGrid(m.astype(np.float32), GridFrame(RES, (-0.6, -0.6), m.shape))
+    res = detect_frontiers(current, robot, cfg, merged=merged)
+    assert res.segments == [] and res.n_dropped_cross_check == alone.n_frontier_cells
+    # A merged map that knows nothing more beyond keeps it, at any margin.
+    m2 = np.full((42, 42), UNK)
+    m2[6:36, 6:36] = g
+    merged2 = OccupancyGrid(m2.astype(np.float32), GridFrame(RES, (-0.6, -0.6), m2.shape))
+    assert cells_of(detect_frontiers(current, robot, cfg, merged=merged2).mask) == cells_of(
+        alone.mask
+    )

@@ -18,9 +18,12 @@ from explore_slam.navigation import (
     Path,
     distance_field,
     extract_path,
+    free_distance,
     nearest_reachable,
     plan,
     plan_many,
+    reachable_goal,
+    reachable_near,
     segment_clear,
     simplify,
     traversable_mask,
@@ -507,3 +510,91 @@ def test_start_equals_goal() -> None:
     assert path.length_m == 0.0
     np.testing.assert_array_equal(path.cells, [[10, 10]])
     assert path.waypoints_xy.shape == (1, 2)
+
+
+# --------------------------------------------------------------------------- goal regions
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_free_distance_is_the_minimum_over_single_sources(seed: int) -> None:
+    rng = np.random.default_rng(800 + seed)
+    free = rng.random((25, 30)) >= 0.3
+    sources = np.argwhere(rng.random(free.shape) < 0.01)
+    sources = np.vstack([sources, [[-1, 3], [3, 40]]])  # outside: ignored
+    expect = np.full(free.shape, np.inf)
+    for r, c in sources:
+        if 0 <= r < 25 and 0 <= c < 30 and free[r, c]:
+            expect = np.minimum(expect, reference_field(free, (int(r), int(c))))
+    assert_same_field(free_distance(free, sources), expect)
+    capped = free_distance(free, sources, max_cost_cells=4.0)
+    assert_same_field(capped, np.where(expect <= 4.0, expect, np.inf))
+    assert np.isinf(free_distance(free, np.zeros((0, 2), dtype=int))).all()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_reachable_near_brute_force(seed: int) -> None:
+    rng = np.random.default_rng(900 + seed)
+    free = rng.random((24, 24)) >= 0.25
+    trav = free & (rng.random(free.shape) >= 0.3)
+    start = (int(rng.integers(24)), int(rng.integers(24)))
+    trav[start] = free[start] = True
+    dist = distance_field(trav, start)
+    for _ in range(10):
+        cells = np.argwhere(rng.random(free.shape) < 0.01)
+        radius = float(rng.choice([0.0, 1.5, 4.0]))
+        to = np.full(free.shape, np.inf)
+        for r, c in cells:
+            if free[r, c]:
+                to = np.minimum(to, reference_field(free, (int(r), int(c))))
+        cand = [
+            (to[r, c], dist[r, c], r * 24 + c)
+            for r, c in np.argwhere(np.isfinite(dist) & (to <= radius + 1e-9))
+        ]
+        expect = None if not cand else divmod(int(min(cand)[2]), 24)
+        assert reachable_near(dist, free, cells, radius) == expect
+        if len(cells) == 1:
+            goal = (int(cells[0, 0]), int(cells[0, 1]))
+            if free[goal]:
+                assert reachable_goal(dist, free, goal, radius) == expect
+
+
+def _door_and_sliver() -> np.ndarray:
+    """A corridor (rows 1..9) under a wall (rows 10, 11) with a door at cols 20..29; above
+    the wall, the sliver of the room a scan saw through the door at a slant: rows 12, 13
+    from col 1 to the door, too close to the wall for the robot anywhere but at the door."""
+    tri = np.full((30, 40), UNKNOWN, dtype=np.int8)
+    tri[0, :] = OCCUPIED
+    tri[1:10, 1:39] = FREE
+    tri[10:12, :] = OCCUPIED
+    tri[10:12, 20:30] = FREE
+    tri[12:14, 1:24] = FREE
+    return tri
+
+
+def test_plan_reaches_the_goal_region_when_the_goal_is_beyond_tolerance() -> None:
+    tri = _door_and_sliver()
+    grid = grid_of(tri, RES, origin=(0.0, 0.0))
+    cfg = NavigationConfig(
+        clearance_margin_m=0.05,
+        unknown_clearance_m=0.0,
+        goal_tolerance_m=1.0,
+        fallback_goal_tolerance_m=1.5,
+    )
+    start = centre(grid, (5, 5))
+    goal = centre(grid, (13, 1))  # the segment's representative, at the sliver's far end
+    assert plan(grid, start, goal, RADIUS, cfg) is None
+    region = grid.frame.cell_to_xy(np.array([(13, c) for c in range(1, 24)]))
+    path = plan(grid, start, goal, RADIUS, cfg, region_xy=region)
+    assert path is not None
+    trav = traversable_mask(tri, RES, RADIUS, cfg)
+    check_path(path, trav, grid, (5, 5), path.goal_rc, reference_field(trav, (5, 5)))
+    # Within the tolerance of the sliver through free space, in the door or just above it.
+    to_sliver = free_distance(tri == FREE, grid.frame.xy_to_cell(region))
+    assert to_sliver[path.goal_rc] <= cfg.goal_tolerance_m / RES + 1e-9
+    assert path.goal_rc[0] >= 10 and 20 <= path.goal_rc[1] < 30
+    # plan_many gives the same, goal by goal, and checks its arguments.
+    many = plan_many(grid, start, [goal, goal], RADIUS, cfg, regions_xy=[None, region])
+    assert many[0] is None and many[1] is not None
+    assert many[1].goal_rc == path.goal_rc and many[1].length_m == path.length_m
+    with pytest.raises(ValueError):
+        plan_many(grid, start, [goal], RADIUS, cfg, regions_xy=[None, region])

@@ -9,12 +9,22 @@ to a sibling, and stops when no unvisited node is left. Every arrival adds a pos
 GTSAM pose graph; a revisit adds a loop factor from a scan match, after which
 Algorithm 1 merges the loop nodes' maps and unvisited children whose frontier became
 known are retired.
+
+With ``frontier.cross_check = "neighbours"`` (default) the tree is kept lean and complete
+beyond the paper's letter: a segment becomes a child only if no unvisited child targets the
+same frontier already, a path leads to it, its goal is not where a nearby node already stood,
+and the scan at the goal of a nearer new sibling is not predicted to reveal it; what such a
+prediction misses, the node finds again at its revisit, where it looks for frontiers anew.
+Planning happens in the node's grid frame, and goals may be met anywhere near their
+segment's cells (a door seen at a slant shows a thin strip whose representative lies deep
+in the room). ``paper`` keeps registration exactly as Sec. 3.1 describes.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -25,6 +35,8 @@ from explore_slam.atlas import Atlas
 from explore_slam.config import RunConfig
 from explore_slam.frontier import (
     FrontierResult,
+    Segment,
+    context_cells,
     detect_frontiers,
     frontier_cells,
     segment_frontiers,
@@ -48,9 +60,19 @@ from explore_slam.tree import FrontierTree, NodeState, PredictedEdge, format_loo
 
 log = logging.getLogger(__name__)
 
-#: A frontier found again at a revisit is new only if its representative lies farther than
-#: this from every earlier child of the node, metres.
-_DUPLICATE_M = 1.0
+#: A frontier segment with at least this fraction of its cells within ``_OVERLAP_M`` (metres)
+#: of the frontier of an unvisited child (of a nearby node) is that frontier seen again.
+_OVERLAP_FRACTION = 0.5
+_OVERLAP_M = 0.25
+#: A segment whose goal lies within this of a visited node is not registered, metres: the
+#: robot stood there and it stayed unknown.
+_SAME_PLACE_M = 0.5
+#: A segment is left to a nearer sibling when at least this fraction of its cells lie in
+#: that sibling's predicted view: within this fraction of the sensor range of its goal.
+_SEEN_FRACTION = 0.8
+_SEEN_RANGE = 0.8
+#: Retirement reasons of children no path led to (from the parent, or later).
+_UNREACHABLE = ("unreachable from its parent", "unreachable")
 
 
 @dataclass
@@ -178,7 +200,7 @@ class LocalTreeStrategy(Strategy):
                 info.kind = "revisit"
         info.node = node
         self.current = node
-        decision = self._decide(info)
+        decision = self._decide(info, scan)
         self._pending = decision
         self._step += 1
         return decision, info
@@ -197,6 +219,8 @@ class LocalTreeStrategy(Strategy):
         map_id = self.atlas.add_node(node, grid, est, grid_pose)
         self.tree.mark_visited(node, map_id)
         self.node_key[node] = key
+        if self.cfg.slam.enabled and self.cfg.slam.register_legs and key > 0:
+            self._register_leg(node, key, scan, info)
         if self.cfg.slam.enabled and self.cfg.slam.chance_loops and key > 0:
             self._chance_loop(node, key, scan, info)
         self._register_children(node, info)
@@ -218,11 +242,7 @@ class LocalTreeStrategy(Strategy):
         if self.cfg.frontier.cross_check == "neighbours":
             here = self.node_estimate(node)
             reach = 2.0 * self.cfg.sensor.max_range_m
-            for mid in list(self.atlas.maps):
-                if mid in maps:
-                    continue
-                if self.atlas.members_near([mid], here, reach - self._local_half):
-                    maps.add(mid)
+            maps |= self.atlas.maps_near(here, reach - self._local_half)
         return maps
 
     def _frontiers(self, node: int, maps: set[int]) -> FrontierResult:
@@ -237,14 +257,22 @@ class LocalTreeStrategy(Strategy):
         """
         grid = self.atlas.grids[node]
         grid_pose = self.atlas.grid_poses[node]
-        est_grid = self.node_estimate(node).compose(grid_pose)
-        merged = self.atlas.render_maps(maps, est_grid, grid.frame)
-        robot_xy = _apply(grid_pose.inverse(), (0.0, 0.0))
         fcfg = self.cfg.frontier
+        # The merge is rendered a margin larger than the node's grid, so that a cell on the
+        # grid's border is no frontier where another map knows what lies beyond it.
+        pad = context_cells(fcfg)
+        f = grid.frame
+        big = GridFrame(
+            f.resolution,
+            (f.origin[0] - pad * f.resolution, f.origin[1] - pad * f.resolution),
+            (f.shape[0] + 2 * pad, f.shape[1] + 2 * pad),
+        )
+        merged = self.atlas.render_maps(maps, self._grid_frame(node), big)
+        robot_xy = _apply(grid_pose.inverse(), (0.0, 0.0))
         if fcfg.cross_check == "paper":
             return detect_frontiers(grid, robot_xy, fcfg, merged=merged)
         near = cv2.dilate(grid.free_mask().astype(np.uint8), np.ones((5, 5), np.uint8))
-        cells = frontier_cells(merged, fcfg) & near.astype(bool)
+        cells = frontier_cells(merged, fcfg)[pad:-pad, pad:-pad] & near.astype(bool)
         segments, n_small, n_small_cells = segment_frontiers(cells, grid.frame, robot_xy, fcfg)
         mask = np.zeros(grid.shape, dtype=bool)
         for seg in segments:
@@ -260,34 +288,56 @@ class LocalTreeStrategy(Strategy):
             n_dropped_small_cells=n_small_cells,
         )
 
-    def _known_places(self, node: int, maps: set[int]) -> np.ndarray:
-        """(k, 2) estimate-frame places near ``node`` that are visited or already targeted.
+    def _visited_places(self, maps: set[int]) -> np.ndarray:
+        """(k, 2) estimate-frame positions of the visited members of ``maps``."""
+        places = [self.node_position(k) for mid in maps for k in self.atlas.maps[mid].poses]
+        return np.array(places, dtype=float).reshape(-1, 2)
 
-        The visited members of the nearby maps and the target of every child of theirs
-        (visited, unvisited or retired), ``node`` and its own target left out (the robot may
-        have stopped short of it): a frontier segment whose representative
-        falls within ``_DUPLICATE_M`` of one is not registered again, so an unobservable
-        frontier is not chased from node to node. Local: only nearby maps are looked at.
+    def _taken_mask(self, node: int, maps: set[int], frame: GridFrame) -> np.ndarray:
+        """bool ``frame.shape`` (``node``'s grid frame): cells near a frontier already a target.
+
+        The frontier cells of every unvisited child of the visited members of ``maps``
+        (and of those retired because their frontier became known), grown by
+        ``_OVERLAP_M``. Local: only nearby maps are looked at.
         """
-        places = []
+        mask = np.zeros(frame.shape, dtype=np.uint8)
+        to_grid = self._grid_frame(node).inverse()
         for mid in maps:
             for k in self.atlas.maps[mid].poses:
-                if k != node:
-                    places.append(self.node_position(k))
-                est = self.node_estimate(k)
+                t = to_grid.compose(self.node_estimate(k)).matrix()
                 for c in self.tree.nodes[k].children:
-                    if c == node:
+                    child = self.tree.nodes[c]
+                    if child.frontier_xy is None or child.state is NodeState.VISITED:
                         continue
-                    edge = self.tree.nodes[c].edge_minus
-                    assert edge is not None
-                    places.append(_apply(est, (edge.pose.x(), edge.pose.y())))
-        return np.array(places, dtype=float).reshape(-1, 2)
+                    if child.state is NodeState.RETIRED and child.retired_reason in _UNREACHABLE:
+                        continue
+                    rc = frame.xy_to_cell(child.frontier_xy @ t[:2, :2].T + t[:2, 2])
+                    rc = rc[frame.contains(rc)]
+                    mask[rc[:, 0], rc[:, 1]] = 1
+        r = max(1, math.ceil(_OVERLAP_M / frame.resolution - 1e-9))
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        return cv2.dilate(mask, kernel).view(bool)
+
+    def _untargeted(self, node: int, maps: set[int], segments: list[Segment]) -> list[Segment]:
+        """The segments that are not the frontier of an unvisited child seen again.
+
+        A segment with at least ``_OVERLAP_FRACTION`` of its cells on :meth:`_taken_mask`
+        is already a target of the tree (``neighbours`` mode).
+        """
+        if not segments:
+            return segments
+        taken = self._taken_mask(node, maps, self.atlas.grids[node].frame)
+        return [
+            s for s in segments if taken[s.cells[:, 0], s.cells[:, 1]].mean() < _OVERLAP_FRACTION
+        ]
 
     def _register_children(self, node: int, info: Arrival, revisit: bool = False) -> None:
         """Register one child per frontier segment, with its predicted edge Edge-.
 
-        At a revisit (``neighbours`` mode) the node looks again with what the merges have
-        brought; segments near one of its earlier children are not registered twice.
+        ``paper``: every segment (one no path leads to is registered and retired at once).
+        ``neighbours``: the segments :meth:`_untargeted` and :meth:`_worth_a_visit` keep,
+        both at the first visit and at a revisit, where the node looks again with what its
+        children's maps have brought.
         """
         maps = self._cross_check_maps(node)
         result = self._frontiers(node, maps)
@@ -297,27 +347,29 @@ class LocalTreeStrategy(Strategy):
         grid_pose = self.atlas.grid_poses[node]
         grid = self.atlas.grids[node]
         segments = result.segments
+        neighbours = self.cfg.frontier.cross_check == "neighbours"
+        if neighbours:
+            segments = self._untargeted(node, maps, segments)
         goals = [_apply(grid_pose, s.representative_xy) for s in segments]
-        if segments and self.cfg.frontier.cross_check == "neighbours":
-            taken = self._known_places(node, maps)
-            if len(taken):
-                est = self.node_estimate(node)
-                g = np.array([_apply(est, xy) for xy in goals])
-                d = np.linalg.norm(g[:, None, :] - taken[None, :, :], axis=2).min(axis=1)
-                keep = np.flatnonzero(d > _DUPLICATE_M)
-                segments = [segments[i] for i in keep]
-                goals = [goals[i] for i in keep]
         if not segments:
             return
-        window = self._window(self.node_estimate(node), (0.0, 0.0), maps)
+        # Planned in the node's grid frame, the lattice its own map was built in, so the
+        # thin strips a scan sees through a door at a slant are not resampled away.
+        robot_g = _apply(grid_pose.inverse(), (0.0, 0.0))
+        window = self._window(self._grid_frame(node), robot_g, maps)
         paths = plan_many(
             window,
-            (0.0, 0.0),
-            goals,
+            robot_g,
+            [s.representative_xy for s in segments],
             self.cfg.motion.robot_radius_m,
             self.cfg.navigation,
+            regions_xy=[grid.frame.cell_to_xy(s.cells) for s in segments],
         )
-        for seg, goal, path in zip(segments, goals, paths, strict=True):
+        todo: Sequence[tuple[Segment, tuple[float, float], Path | None]]
+        todo = list(zip(segments, goals, paths, strict=True))
+        if neighbours:
+            todo = self._worth_a_visit(node, maps, window, todo, info)
+        for seg, goal, path in todo:
             x, y = goal
             cells_xy = np.array(
                 [_apply(grid_pose, p) for p in grid.frame.cell_to_xy(seg.cells)]
@@ -330,27 +382,94 @@ class LocalTreeStrategy(Strategy):
                 self.tree.retire(child.id, "unreachable from its parent")
                 info.n_retired += 1
             else:
-                self._legs[child.id] = path.waypoints_xy
+                self._legs[child.id] = np.array(
+                    [_apply(grid_pose, p) for p in path.waypoints_xy]
+                ).reshape(-1, 2)
+
+    def _worth_a_visit(
+        self,
+        node: int,
+        maps: set[int],
+        window: OccupancyGrid,
+        todo: Sequence[tuple[Segment, tuple[float, float], Path | None]],
+        info: Arrival,
+    ) -> list[tuple[Segment, tuple[float, float], Path]]:
+        """The segments worth a child of their own (``neighbours`` mode), nearest first.
+
+        Register only what the robot can get to see from a new place: not a segment no
+        path leads to, nor one whose goal is where a nearby node already stood (it stayed
+        unknown from there, so it is not observable from where the robot can get; this
+        also stops a frontier being chased from node to node), nor one that the scan at
+        the goal of a nearer kept segment is predicted to reveal: at least
+        ``_SEEN_FRACTION`` of its cells within ``_SEEN_RANGE`` of the sensor range of that
+        goal, in line of sight through cells not known occupied (DFS goes to the nearer one
+        first; what it does not reveal, the node finds again at its revisit).
+        """
+        places = self._visited_places(maps)
+        est_grid = self._grid_frame(node)
+        occupied = window.occupied_mask()
+        reach = _SEEN_RANGE * self.cfg.sensor.max_range_m / window.resolution
+        grid = self.atlas.grids[node]
+        kept: list[tuple[Segment, tuple[float, float], Path]] = []
+        extra = info.extra
+        ranked = sorted(
+            ((s, g, p) for s, g, p in todo if p is not None), key=lambda t: (t[2].length_m, t[1])
+        )
+        extra["n_unreachable"] = extra.get("n_unreachable", 0) + len(todo) - len(ranked)
+        for seg, goal, path in ranked:
+            end = _apply(est_grid, path.waypoints_xy[-1])
+            if len(places) and np.hypot(*(places - end).T).min() < _SAME_PLACE_M:
+                extra["n_seen_from_there"] = extra.get("n_seen_from_there", 0) + 1
+                continue
+            cells = window.frame.xy_to_cell(grid.frame.cell_to_xy(seg.cells))
+            if any(
+                _visible_fraction(occupied, k[2].goal_rc, cells, reach) >= _SEEN_FRACTION
+                for k in kept
+            ):
+                extra["n_seen_from_sibling"] = extra.get("n_seen_from_sibling", 0) + 1
+                continue
+            kept.append((seg, goal, path))
+        return kept
 
     # ------------------------------------------------------------ revisits
     def _revisit(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
-        """Arrival at a visited node (child to parent): the induced loop closure."""
+        """Arrival at a visited node (child to parent): the induced loop closure.
+
+        In ``neighbours`` mode the node then looks for frontiers again, with what its
+        children's maps (merged or only nearby) have brought, whether the loop closed or not.
+        """
         child = self.current
         assert child is not None
         self.previous = child
-        if not self.cfg.slam.enabled:
-            self.graph.optimize()
-            return
         self.graph.optimize()
-        match = self._match(node, key, scan)
-        if match is None or not match.ok:
-            info.loop_score = match.score if match is not None else float("nan")
-            return
-        self.graph.add_loop(self.node_key[node], key, match.pose, match.covariance)
-        self.graph.optimize()
-        self._close(node, [node, child], None, "induced", match, key, info)
+        if self.cfg.slam.enabled:
+            match = self._match(node, key, scan)
+            if match is None or not match.ok:
+                info.loop_score = match.score if match is not None else float("nan")
+            else:
+                self.graph.add_loop(self.node_key[node], key, match.pose, match.covariance)
+                self.graph.optimize()
+                self._close(node, [node, child], None, "induced", match, key, info)
         if self.cfg.frontier.cross_check == "neighbours":
             self._register_children(node, info, revisit=True)
+
+    def _register_leg(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
+        """A second measurement of the leg's Edge+: the new node's scan against its parent's map.
+
+        The child lies within sensor range of its parent (it was a frontier of the parent's
+        map), so the two views overlap; a verified match adds a robust factor parent -> child
+        to the graph. It is not a loop closure: no maps are merged.
+        """
+        parent = self.tree.nodes[node].parent
+        if parent is None or parent not in self.node_key:
+            return
+        match = self._match(parent, key, scan)
+        if match is None or not match.ok:
+            return
+        self.graph.add_loop(self.node_key[parent], key, match.pose, match.covariance)
+        self.graph.optimize()
+        self._refresh()
+        info.extra["leg_match_score"] = match.score
 
     def _chance_loop(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
         """A new node that lands where a visited node already is: verify by scan match."""
@@ -391,7 +510,9 @@ class LocalTreeStrategy(Strategy):
         # expressed relative to the node.
         ref = self.node_estimate(node)
         frame = GridFrame.around((ref.x(), ref.y()), self._local_half + 2.0, self.res)
-        grid = self.atlas.render_maps({self.atlas.node_map[node]}, gtsam.Pose2(), frame)
+        # The node's own grid only: a merged map carries the residual errors of every merge,
+        # and matching against it would fold them into the loop measurement.
+        grid = self.atlas.render([(node, ref)], gtsam.Pose2(), frame)
         cov = self.graph.between_covariance(self.node_key[node], key)
         wxy, wth = window_from_covariance(cov, self.cfg.slam)
         found = match_scan(pts, grid, self.graph.pose(key), wxy, wth, self.cfg.slam)
@@ -438,6 +559,14 @@ class LocalTreeStrategy(Strategy):
         self.atlas.refresh({n: self.graph.pose(k) for n, k in self.node_key.items()})
 
     # ------------------------------------------------------------- deciding
+    def _grid_frame(self, node: int) -> gtsam.Pose2:
+        """Pose of ``node``'s grid frame in the estimate frame (its map's cell lattice).
+
+        Windows are rendered in this frame: the node's own grid lands cell for cell, and
+        the other grids move only by the corrections the pose graph has made since.
+        """
+        return self.node_estimate(node).compose(self.atlas.grid_poses[node])
+
     def _window(
         self, frame_pose: gtsam.Pose2, center: tuple[float, float], maps: set[int]
     ) -> OccupancyGrid:
@@ -449,14 +578,17 @@ class LocalTreeStrategy(Strategy):
         children = self.tree.unvisited_children(node)
         if not children:
             return 0
-        est = self.node_estimate(node)
-        window = self._window(est, (0.0, 0.0), self._cross_check_maps(node))
+        grid_pose = self.atlas.grid_poses[node]
+        robot_g = _apply(grid_pose.inverse(), (0.0, 0.0))
+        window = self._window(self._grid_frame(node), robot_g, self._cross_check_maps(node))
         mask = frontier_cells(window, self.cfg.frontier).astype(np.uint8)
         mask = cv2.dilate(mask, np.ones((5, 5), np.uint8)).astype(bool)
+        to_grid = grid_pose.inverse().matrix()
         retired = 0
         for child in children:
             assert child.frontier_xy is not None
-            rc = window.frame.xy_to_cell(child.frontier_xy)
+            xy = child.frontier_xy @ to_grid[:2, :2].T + to_grid[:2, 2]
+            rc = window.frame.xy_to_cell(xy)
             inside = window.frame.contains(rc)
             if not inside.any():
                 continue
@@ -466,19 +598,30 @@ class LocalTreeStrategy(Strategy):
                 retired += 1
         return retired
 
-    def _decide(self, info: Arrival) -> Decision:
+    def _decide(self, info: Arrival, scan: Scan | None = None) -> Decision:
         node = self.current
         assert node is not None
         info.n_retired += self._revalidate(node)
         here = self.estimate()
-        node_est = self.node_estimate(node)
-        robot_local = node_est.between(here)
+        grid_est = self._grid_frame(node)
+        grid_pose = self.atlas.grid_poses[node]
+        robot_local = grid_est.between(here)
         maps = self._cross_check_maps(node)
         parent = self.tree.nodes[node].parent
         if parent is not None:
             maps.add(self.atlas.node_map[parent])
-        window = self._window(node_est, (robot_local.x(), robot_local.y()), maps)
-        self.last_window, self.last_window_pose = window, node_est
+        window = self._window(grid_est, (robot_local.x(), robot_local.y()), maps)
+        if scan is not None:
+            # The arrival scan, placed at the robot's estimate, goes into the planning window
+            # too: obstacles right around the robot are then where its sensor sees them, even
+            # when the estimate is off against the maps (after a contact, say).
+            now = OccupancyGrid.empty(window.frame, self.cfg.grid)
+            integrate(now, robot_local, scan, self.cfg.grid)
+            window.logodds[now.occupied_mask()] = self.cfg.grid.l_max
+            unknown = ~window.known_mask()
+            window.logodds[unknown] += now.logodds[unknown]
+        self.last_window, self.last_window_pose = window, grid_est
+        to_grid = grid_pose.inverse().matrix()
         start = (robot_local.x(), robot_local.y())
         children = sorted(
             self.tree.unvisited_children(node),
@@ -486,25 +629,29 @@ class LocalTreeStrategy(Strategy):
         )
         for child in children:
             assert child.edge_minus is not None
-            goal = child.edge_minus.pose
+            goal = grid_pose.transformTo(child.edge_minus.pose.translation())
+            region = None
+            if child.frontier_xy is not None:
+                region = child.frontier_xy @ to_grid[:2, :2].T + to_grid[:2, 2]
             path = plan(
                 window,
                 start,
-                (goal.x(), goal.y()),
+                (float(goal[0]), float(goal[1])),
                 self.cfg.motion.robot_radius_m,
                 self.cfg.navigation,
+                region_xy=region,
             )
             if path is None:
                 self.tree.retire(child.id, "unreachable")
                 info.n_retired += 1
                 continue
-            return self._go(DOWN, child.id, path, node_est, here)
+            return self._go(DOWN, child.id, path, grid_est, here)
         if parent is None:
             reason = "no unvisited node left"
             if self.tree.any_unvisited():
                 reason = "root explored; unvisited nodes left elsewhere"
             return Decision(DONE, departure=here, reason=reason)
-        parent_local = node_est.between(self.node_estimate(parent))
+        parent_local = grid_est.between(self.node_estimate(parent))
         path = plan(
             window,
             start,
@@ -513,7 +660,7 @@ class LocalTreeStrategy(Strategy):
             self.cfg.navigation,
         )
         if path is not None:
-            return self._go(UP, parent, path, node_est, here)
+            return self._go(UP, parent, path, grid_est, here)
         # Retrace the leg that brought the robot here, backwards.
         leg = self._legs.get(node)
         parent_est = self.node_estimate(parent)
@@ -551,6 +698,38 @@ class LocalTreeStrategy(Strategy):
 
     def node_states(self) -> dict[str, int]:
         return {s.value: self.tree.count(s) for s in NodeState}
+
+
+def _visible_fraction(
+    occupied: np.ndarray, eye: tuple[int, int], cells: np.ndarray, reach_cells: float
+) -> float:
+    """Fraction of ``cells`` (``(k, 2)`` ``[row, col]``) within ``reach_cells`` of ``eye``
+    whose straight line from ``eye`` crosses no ``occupied`` cell (sampled every half cell).
+
+    Unknown cells count as transparent: an optimistic prediction of what a scan at ``eye``
+    would see. Cells outside the grid count as not visible.
+    """
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    if len(cells) == 0:
+        return 0.0
+    rows, cols = occupied.shape
+    d = cells - np.asarray(eye)
+    length = np.hypot(d[:, 0], d[:, 1])
+    ok = (length <= reach_cells) & (cells[:, 0] >= 0) & (cells[:, 0] < rows)
+    ok &= (cells[:, 1] >= 0) & (cells[:, 1] < cols)
+    if not ok.any():
+        return 0.0
+    n = int(np.ceil(2.0 * length[ok].max())) + 1
+    t = np.linspace(0.0, 1.0, n)
+    rr = np.rint(eye[0] + t[None, :] * d[ok, 0:1]).astype(np.int64)
+    cc = np.rint(eye[1] + t[None, :] * d[ok, 1:2]).astype(np.int64)
+    inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+    blocked = np.zeros(rr.shape, dtype=bool)
+    blocked[inside] = occupied[rr[inside], cc[inside]]
+    # The target cell itself may be a wall-adjacent frontier cell: only what lies before it.
+    blocked[:, -1] = False
+    seen = ~blocked.any(axis=1)
+    return float(seen.sum()) / len(cells)
 
 
 def _apply(pose: gtsam.Pose2, xy: tuple[float, float] | np.ndarray) -> tuple[float, float]:

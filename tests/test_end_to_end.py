@@ -1,0 +1,133 @@
+"""End-to-end exploration runs: status, coverage and map accuracy on the shipped worlds.
+
+CI runs `tiny` from every start and `corridor` and `hall` from two starts each; the full
+matrix (every shipped world, every start, both planners) is marked slow.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+
+from explore_slam.config import RunConfig, parse_config
+from explore_slam.experiment import RunResult, run
+from explore_slam.world import load_world
+from explore_slam.worldgen import random_world
+
+#: Acceptance with exact odometry and ranges (noise off).
+MIN_COVERAGE = 0.99
+MIN_ACCURACY = 0.99
+#: Over procedural worlds.
+MIN_COVERAGE_PROCEDURAL = 0.98
+
+RESULT_KEYS = {
+    "world",
+    "start",
+    "planner",
+    "seed",
+    "status",
+    "n_measurements",
+    "n_nodes",
+    "n_loop_closures",
+    "travel_distance_cells",
+    "travel_distance_m",
+    "coverage",
+    "map_accuracy",
+    "ate_rmse_m",
+    "odometry_ate_rmse_m",
+    "decision_time_s",
+    "decision_times_s",
+    "wall_time_s",
+    "versions",
+}
+
+
+@functools.cache
+def _run(world: str, start: int, planner: str, noise: str = "off", seed: int = 0) -> RunResult:
+    cfg = parse_config(
+        {"world": world, "start": start, "planner": planner, "noise": noise, "seed": seed}
+    )
+    return run(cfg)
+
+
+def _starts(world: str) -> list[int]:
+    return list(range(1, len(load_world(world).starts) + 1))
+
+
+def _check(res: RunResult) -> None:
+    r = res.result
+    where = f"{r['planner']} on {r['world']} start {r['start']}"
+    assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
+    assert r["coverage"] >= MIN_COVERAGE, f"{where}: coverage {r['coverage']:.4f}"
+    assert r["map_accuracy"] >= MIN_ACCURACY, f"{where}: map accuracy {r['map_accuracy']:.4f}"
+
+
+@pytest.mark.parametrize("planner", ["dfs", "sf"])
+@pytest.mark.parametrize("start", _starts("tiny"))
+def test_tiny_every_start_completes(planner: str, start: int) -> None:
+    _check(_run("tiny", start, planner))
+
+
+@pytest.mark.parametrize("planner", ["dfs", "sf"])
+@pytest.mark.parametrize(
+    ("world", "start"), [("corridor", 1), ("corridor", 8), ("hall", 1), ("hall", 6)]
+)
+def test_ci_subset_completes(world: str, start: int, planner: str) -> None:
+    _check(_run(world, start, planner))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("planner", ["dfs", "sf"])
+@pytest.mark.parametrize(
+    ("world", "start"),
+    [(w, s) for w in ("tiny", "corridor", "hall", "corridors") for s in _starts(w)],
+)
+def test_full_matrix_completes(world: str, start: int, planner: str) -> None:
+    _check(_run(world, start, planner))
+
+
+def test_result_has_the_contract_keys() -> None:
+    r = _run("tiny", 1, "dfs").result
+    assert RESULT_KEYS <= set(r)
+    assert set(r["decision_time_s"]) == {"min", "max", "mean", "median", "p95"}
+    assert len(r["decision_times_s"]) == r["n_steps"]
+    assert r["status"] in ("complete", "budget_exhausted", "stuck")
+
+
+def test_noise_off_estimate_is_exact() -> None:
+    r = _run("tiny", 2, "dfs").result
+    assert r["odometry_ate_rmse_m"] < 1e-6
+    assert r["ate_rmse_m"] < 0.02
+
+
+def test_noise_default_dfs_corrects_drift() -> None:
+    """Under the default noise the loop closures pull the estimate back (tiny, one seed)."""
+    res = _run("tiny", 1, "dfs", noise="default", seed=3)
+    r = res.result
+    assert r["status"] == "complete"
+    assert r["n_loop_closures"] > 0
+    assert r["odometry_ate_rmse_m"] > 0.0
+    assert r["ate_rmse_m"] <= r["odometry_ate_rmse_m"]
+
+
+def test_same_seed_same_result() -> None:
+    a = run(parse_config({"world": "tiny", "start": 3, "planner": "dfs", "seed": 5})).result
+    b = run(parse_config({"world": "tiny", "start": 3, "planner": "dfs", "seed": 5})).result
+    for key in ("decision_time_s", "decision_times_s", "wall_time_s"):
+        a.pop(key)
+        b.pop(key)
+    assert a == b
+
+
+@pytest.mark.parametrize("planner", ["dfs", "sf"])
+def test_procedural_worlds_complete(planner: str) -> None:
+    """Both planners explore 20 seeded procedural worlds (noise off) nearly completely."""
+    low = []
+    for seed in range(20):
+        world = random_world(seed)
+        cfg = RunConfig(world=world.name, start=None, start_pose=world.starts[0], planner=planner)
+        r = run(cfg.model_copy(update={"noise": "off"}), world=world).result
+        if r["status"] != "complete" or r["coverage"] < MIN_COVERAGE_PROCEDURAL:
+            low.append((seed, r["status"], round(r["coverage"], 4)))
+    assert not low, f"{planner}: {low}"

@@ -1,0 +1,222 @@
+"""Behaviour of the paper's DFS (planner ``dfs``, Sec. 4.1) on small worlds.
+
+Every decision is recorded while the run goes (the tree changes as it runs) and checked
+against the strategy's tree: moves go only to a child of the current node or to its parent,
+never to a sibling; a move down goes to the nearest unvisited child by Edge- distance;
+retired nodes are never visited; children are only registered at the node where the robot
+stands; the tree stays a tree; the run ends only when no unvisited node is left.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from explore_slam.config import parse_config
+from explore_slam.experiment import RunResult, run
+from explore_slam.explorer import Observer, Step
+from explore_slam.strategies.base import DONE, DOWN, UP, Strategy
+from explore_slam.strategies.local_tree import LocalTreeStrategy, _visible_fraction
+from explore_slam.tree import NodeState
+from explore_slam.world import World
+
+MIN_COVERAGE = 0.99
+
+
+@dataclass
+class Snapshot:
+    """What the tree looked like right after one decision."""
+
+    step: int
+    node: int
+    parent: int | None
+    kind: str
+    target: int | None
+    unvisited: list[tuple[float, int]]
+    """(Edge- distance, id) of the node's unvisited children, after the decision."""
+    target_state: NodeState | None
+    new_nodes: dict[int, int | None]
+    """Nodes created since the previous decision, with their parents."""
+
+
+class Recorder(Observer):
+    """Snapshots the tree at every decision and checks that it is a tree."""
+
+    def __init__(self) -> None:
+        self.snaps: list[Snapshot] = []
+        self._known: set[int] = set()
+
+    def on_step(self, step: Step, strategy: Strategy) -> None:
+        assert isinstance(strategy, LocalTreeStrategy)
+        tree = strategy.tree
+        tree.check_tree()
+        node = step.arrival.node
+        assert node is not None
+        d = step.decision
+        unvisited = []
+        for c in tree.unvisited_children(node):
+            assert c.edge_minus is not None
+            unvisited.append((c.edge_minus.distance_m, c.id))
+        new = {k: tree.nodes[k].parent for k in tree.nodes if k not in self._known}
+        self._known.update(new)
+        self.snaps.append(
+            Snapshot(
+                step=step.step,
+                node=node,
+                parent=tree.nodes[node].parent,
+                kind=d.kind,
+                target=d.target,
+                unvisited=sorted(unvisited),
+                target_state=tree.nodes[d.target].state if d.target is not None else None,
+                new_nodes=new,
+            )
+        )
+
+
+def _run(config: dict, world: World | None = None) -> tuple[RunResult, Recorder]:
+    rec = Recorder()
+    res = run(parse_config({"planner": "dfs", **config}), observers=[rec], world=world)
+    return res, rec
+
+
+@functools.cache
+def _tiny(start: int, noise: str = "off", seed: int = 0) -> tuple[RunResult, Recorder]:
+    return _run({"world": "tiny", "start": start, "noise": noise, "seed": seed})
+
+
+def _check_dfs(res: RunResult, rec: Recorder) -> None:
+    """The DFS invariants over the recorded decisions and the final tree."""
+    strategy = res.strategy
+    assert isinstance(strategy, LocalTreeStrategy)
+    tree = strategy.tree
+    tree.check_tree()
+    assert res.result["n_nodes"] == len(tree)
+    assert len(rec.snaps) == len(res.steps)
+    for snap, row in zip(rec.snaps, res.steps, strict=True):
+        # The step log says the same as the recorder.
+        assert row["node"] == snap.node and row["decision"] == snap.kind
+        assert row["target"] == ("" if snap.target is None else snap.target)
+        # Children are registered only at the node where the robot stands.
+        for k, parent in snap.new_nodes.items():
+            assert (k == 1 and parent is None) or parent == snap.node, (snap.step, k, parent)
+        if snap.kind == DOWN:
+            assert snap.target is not None
+            assert tree.nodes[snap.target].parent == snap.node, "down to a non-child"
+            assert snap.target_state is NodeState.UNVISITED
+            # The nearest unvisited child by Edge- distance (ties to the smaller id).
+            assert snap.unvisited and snap.unvisited[0][1] == snap.target, snap
+            assert math.isfinite(snap.unvisited[0][0])
+        elif snap.kind == UP:
+            # Up only when no unvisited child is left, and only to the parent.
+            assert snap.unvisited == [], snap
+            assert snap.parent is not None and snap.target == snap.parent
+        else:
+            assert snap.kind == DONE
+            assert snap is rec.snaps[-1]
+            assert snap.parent is None and snap.unvisited == []
+    # Every move goes to the current node's child or parent: never between siblings.
+    moves = [(s.node, s.target) for s in rec.snaps if s.target is not None]
+    for a, b in moves:
+        assert tree.nodes[b].parent == a or tree.nodes[a].parent == b, (a, b)
+    # Consecutive arrivals agree with the decisions that led to them.
+    for prev, snap in zip(rec.snaps, rec.snaps[1:], strict=False):
+        assert snap.node == prev.target
+    # Retired nodes are never visited; every visited node was arrived at.
+    arrived = {row["node"] for row in res.steps}
+    for n in tree:
+        if n.state is NodeState.RETIRED:
+            assert n.id not in arrived
+            assert n.retired_reason
+        elif n.state is NodeState.VISITED:
+            assert n.id in arrived
+    if res.status == "complete":
+        assert not tree.any_unvisited()
+        assert arrived == {n.id for n in tree if n.state is NodeState.VISITED}
+
+
+@pytest.mark.parametrize("start", [1, 2, 3])
+def test_dfs_on_tiny_noise_off(start: int) -> None:
+    res, rec = _tiny(start)
+    _check_dfs(res, rec)
+    assert res.status == "complete"
+    assert res.result["coverage"] >= MIN_COVERAGE
+    assert res.result["map_accuracy"] >= 0.99
+    # Goes down at least once and climbs back to the root.
+    kinds = [s.kind for s in rec.snaps]
+    assert DOWN in kinds and UP in kinds and kinds[-1] == DONE
+    assert rec.snaps[-1].node == 1
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_dfs_invariants_hold_under_noise(seed: int) -> None:
+    res, rec = _tiny(2, noise="default", seed=seed)
+    _check_dfs(res, rec)
+    assert res.status == "complete"
+    assert res.result["coverage"] >= MIN_COVERAGE
+
+
+def test_paper_cross_check_mode_completes_tiny() -> None:
+    res, rec = _run(
+        {"world": "tiny", "start": 1, "noise": "off", "frontier": {"cross_check": "paper"}}
+    )
+    _check_dfs(res, rec)
+    assert res.status == "complete"
+    assert res.result["coverage"] >= MIN_COVERAGE
+
+
+def test_room_whose_door_is_seen_at_a_slant() -> None:
+    """The issue's case: corridor start 2 left two rooms behind doors seen only at a slant."""
+    res, rec = _run({"world": "corridor", "start": 2, "noise": "off"})
+    _check_dfs(res, rec)
+    assert res.status == "complete"
+    assert res.result["coverage"] >= MIN_COVERAGE
+
+
+def _room_world(door_x0: float) -> World:
+    """13 x 6 m: a corridor 2 m wide along the bottom, a room above it, a 1 m door."""
+    res = 0.1
+    occ = np.ones((60, 130), dtype=bool)
+
+    def free(x0: float, x1: float, y0: float, y1: float) -> None:
+        occ[round(y0 / res) : round(y1 / res), round(x0 / res) : round(x1 / res)] = False
+
+    free(0.2, 12.8, 0.2, 2.2)
+    free(4.0, 8.0, 2.4, 5.8)
+    free(door_x0, door_x0 + 1.0, 2.2, 2.4)
+    return World("room", occ, res, (0.0, 0.0), [(1.0, 1.2, 0.0), (11.5, 1.2, math.pi)])
+
+
+@pytest.mark.parametrize("door_x0", [4.0, 7.0])
+@pytest.mark.parametrize("start", [0, 1])
+def test_hand_made_room_is_explored(door_x0: float, start: int) -> None:
+    world = _room_world(door_x0)
+    res, rec = _run(
+        {"noise": "off", "start": None, "start_pose": list(world.starts[start])}, world=world
+    )
+    _check_dfs(res, rec)
+    assert res.status == "complete"
+    assert res.result["coverage"] >= MIN_COVERAGE
+    # The room's free cells (behind the door) are in the final map.
+    room = np.zeros(world.occupied.shape, dtype=bool)
+    room[25:57, 41:79] = True
+    assert (res.map_tristate[room] != -1).mean() >= 0.98
+
+
+# ------------------------------------------------------------------ view prediction
+def test_visible_fraction_known_answers() -> None:
+    occ = np.zeros((21, 21), dtype=bool)
+    eye = (10, 10)
+    cells = np.array([[10, 18], [10, 2], [18, 10], [2, 10]])
+    assert _visible_fraction(occ, eye, cells, 20.0) == 1.0
+    occ[:, 14] = True  # a wall between the eye and the first cell only
+    assert _visible_fraction(occ, eye, cells, 20.0) == pytest.approx(0.75)
+    # Out of reach counts as not seen; so do cells outside the grid.
+    assert _visible_fraction(occ, eye, cells, 7.9) == 0.0
+    assert _visible_fraction(occ, eye, np.array([[10, 30]]), 50.0) == 0.0
+    # A cell right beside the wall (a frontier cell touching it) is still seen.
+    assert _visible_fraction(occ, eye, np.array([[10, 13]]), 20.0) == 1.0
+    assert _visible_fraction(occ, eye, np.zeros((0, 2), dtype=int), 20.0) == 0.0
