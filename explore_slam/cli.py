@@ -444,12 +444,18 @@ def bench(
     seed: Annotated[int, typer.Option("--seed", min=0, help="Run seed (noise on).")] = 0,
     jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Parallel runs.")] = 2,
     sets: SetOpt = None,
+    rerun: Annotated[
+        bool,
+        typer.Option(
+            "--rerun", help="Only the wall time of a corridor run with and without --save."
+        ),
+    ] = False,
     out: Annotated[
         Path | None, typer.Option("--out", help="Write bench.json here (default ./bench.json).")
     ] = None,
 ) -> None:
     """Benchmarks: per-kernel medians and, without --kernels, the scaling benchmark
-    (DFS and SF on campus worlds of growing area)."""
+    (DFS and SF on campus worlds of growing area); --rerun measures logging's cost."""
     import json
     import time
 
@@ -464,6 +470,26 @@ def bench(
     if not console.is_terminal:  # piped to a file: room for the whole table
         console = Console(width=max(console.width, 120))
     doc: dict[str, Any] = {}
+    if rerun:
+        from explore_slam.bench import logging_overhead
+
+        with console.status("corridor dfs, plain and with --save, alternating ..."):
+            rec = logging_overhead(repeats=5)
+        t = Table(title="Rerun logging (corridor, start 1, dfs, default noise; medians of 5)")
+        for col in ("steps", "plain (s)", "with --save (s)", "ratio", ".rrd size (MB)"):
+            t.add_column(col, justify="right")
+        t.add_row(
+            str(rec["n_steps"]),
+            f"{rec['plain_s']:.3f}",
+            f"{rec['logged_s']:.3f}",
+            f"{rec['ratio']:.3f}",
+            f"{rec['rrd_bytes'] / 1e6:.2f}",
+        )
+        console.print(t)
+        doc["rerun"] = rec
+        if out is not None:
+            out.write_text(json.dumps(doc, indent=2) + "\n")
+        return
     if not kernels:
         from explore_slam.sweep import parse_int_list, parse_name_list
 
