@@ -280,3 +280,81 @@ def scaling_benchmark(
                     records.append(rec)
                     notify("done", rec)
     return add_median_ratios(records)
+
+
+def logging_overhead(
+    world: str = "corridor", start: int = 1, planner: str = "dfs", repeats: int = 3
+) -> dict[str, Any]:
+    """Wall time of one run without and with Rerun logging to a temporary ``.rrd`` (the
+    ``--save`` of ``explore-slam run``; the issue allows logging to add at most 30%).
+
+    The same config (default noise and seed) runs ``repeats`` times each way, alternating
+    plain and logged after one untimed warm-up of each (imports, numba caches), so load on a
+    shared machine falls on both alike. A logged time spans the observer's creation to its
+    ``close`` (the recording flushed to disk); the world is loaded once, outside both.
+
+    Returns ``plain_s`` and ``logged_s`` (medians, wall seconds), ``ratio`` (their
+    quotient), ``pair_ratios`` (logged / plain of each alternating pair), ``rrd_bytes``
+    (size of the last recording), ``n_steps``, ``repeats`` and the raw ``plain_times_s`` and
+    ``logged_times_s``. Raises :class:`ConfigError` for ``repeats < 1``.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from explore_slam.config import RunConfig
+    from explore_slam.experiment import run
+    from explore_slam.viz.rerun import RerunObserver
+    from explore_slam.world import load_world
+
+    if repeats < 1:
+        raise ConfigError(f"repeats must be at least 1, got {repeats}")
+    cfg = RunConfig(world=world, start=start, planner=planner)
+    w = load_world(world)
+    steps: set[int] = set()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "run.rrd"
+
+        def plain() -> float:
+            t0 = time.perf_counter()
+            res = run(cfg, world=w)
+            elapsed = time.perf_counter() - t0
+            steps.add(int(res.result["n_steps"]))
+            return elapsed
+
+        def logged() -> float:
+            t0 = time.perf_counter()
+            ob = RerunObserver.create(cfg, w, save=path, spawn=False, connect=None, serve=False)
+            try:
+                res = run(cfg, observers=[ob], world=w, on_setup=ob.bind_experiment)
+            finally:
+                ob.close()
+            elapsed = time.perf_counter() - t0
+            steps.add(int(res.result["n_steps"]))
+            return elapsed
+
+        plain()  # warm-up
+        logged()
+        plain_t: list[float] = []
+        logged_t: list[float] = []
+        for _ in range(repeats):
+            plain_t.append(plain())
+            logged_t.append(logged())
+        rrd_bytes = path.stat().st_size
+    if len(steps) != 1:  # the observer must not change the run
+        log.warning("logged and plain runs took different numbers of steps: %s", sorted(steps))
+    plain_s = float(np.median(plain_t))
+    logged_s = float(np.median(logged_t))
+    return {
+        "world": world,
+        "start": start,
+        "planner": planner,
+        "repeats": repeats,
+        "n_steps": max(steps),
+        "plain_s": plain_s,
+        "logged_s": logged_s,
+        "ratio": logged_s / plain_s,
+        "pair_ratios": [b / a for a, b in zip(plain_t, logged_t, strict=True)],
+        "rrd_bytes": rrd_bytes,
+        "plain_times_s": plain_t,
+        "logged_times_s": logged_t,
+    }
