@@ -15,10 +15,17 @@ import pytest
 import rerun.chunk as rc
 from scipy import ndimage
 
-from explore_slam.config import RunConfig
+from explore_slam.config import RunConfig, SlamConfig
 from explore_slam.errors import ConfigError
 from explore_slam.experiment import RunResult, run
-from explore_slam.viz.rerun import METRICS, RerunObserver, _ellipses
+from explore_slam.slam.pose_graph import PoseGraph
+from explore_slam.viz.rerun import (
+    METRICS,
+    RerunObserver,
+    _ellipses,
+    _first_affected_key,
+    _strips_array,
+)
 from explore_slam.world import World, load_world
 
 EXPECTED_DFS = [
@@ -152,10 +159,11 @@ def test_loop_closures_logged(dfs_run: tuple[RunResult, Path, Rrd]) -> None:
     assert loops, "DFS with noise off on a world with a loop closes child-to-parent loops"
     labels = [lab for batch in rrd.values("world/loops", "LineStrips2D:labels") for lab in batch]
     assert sorted(labels) == sorted(loops)
-    texts = [t[0] for t in rrd.values("world/loops", "TextLog:text")]
+    texts = [t for batch in rrd.values("world/loops", "TextLog:text") for t in batch]
     for text in loops:
         assert any(f"loop {text} closed" in t for t in texts)
-    events = " ".join(t[0] for t in rrd.values("events", "TextLog:text"))
+    # A step's events go out as one batch (one row, several lines).
+    events = " ".join(t for batch in rrd.values("events", "TextLog:text") for t in batch)
     assert all(f"loop {text}" in events for text in loops)
 
 
@@ -173,20 +181,58 @@ def test_ground_truth_image_rows_are_low_y_first(dfs_run: tuple[RunResult, Path,
     assert rrd.last("world", "Transform3D:scale")[0] == pytest.approx([1.0, -1.0, 1.0])
 
 
-def _image_to_world(rrd: Rrd, entity: str, prefix: str) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 2) world (x, y) of the pixel centres and (N,) class ids of the last image."""
+def _affine(rrd: Rrd, entity: str) -> np.ndarray:
+    """(3, 3) homogeneous 2D map of the last Transform3D of ``entity``: scale, then a
+    rotation about z (quaternion or axis-angle), then the translation."""
+    t = rrd.last(entity, "Transform3D:translation")[0]
+    if rrd.rows.get((entity, "Transform3D:quaternion")):
+        x, y, z, w = rrd.last(entity, "Transform3D:quaternion")[0]
+        assert x == pytest.approx(0.0) and y == pytest.approx(0.0)
+        angle = 2.0 * math.atan2(z, w)
+    else:
+        rot = rrd.last(entity, "Transform3D:rotation_axis_angle")[0]
+        assert rot["axis"] == pytest.approx([0.0, 0.0, 1.0])
+        angle = rot["angle"]
+    scale = [1.0, 1.0, 1.0]
+    if rrd.rows.get((entity, "Transform3D:scale")):
+        scale = rrd.last(entity, "Transform3D:scale")[0]
+    c, si = math.cos(angle), math.sin(angle)
+    return np.array(
+        [[c * scale[0], -si * scale[1], t[0]], [si * scale[0], c * scale[1], t[1]], [0, 0, 1]]
+    )
+
+
+def _image(rrd: Rrd, entity: str, prefix: str) -> np.ndarray:
+    """The last image of ``entity`` as a (rows, cols) uint8 array."""
     fmt = rrd.last(entity, f"{prefix}:format")[0]
     img = np.array(rrd.last(entity, f"{prefix}:buffer")[0], dtype=np.uint8)
-    img = img.reshape(fmt["height"], fmt["width"])
-    t = np.array(rrd.last(entity, "Transform3D:translation")[0])
-    rot = rrd.last(entity, "Transform3D:rotation_axis_angle")[0]
-    s = np.array(rrd.last(entity, "Transform3D:scale")[0])
-    assert rot["axis"] == pytest.approx([0.0, 0.0, 1.0])
+    return img.reshape(fmt["height"], fmt["width"])
+
+
+def _image_to_world(
+    rrd: Rrd, entity: str, prefix: str, parents: tuple[str, ...] = ()
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) world (x, y) of the pixel centres and (N,) class ids of the last image, placed
+    by the transforms of ``parents`` (outermost first) and of ``entity`` itself."""
+    img = _image(rrd, entity, prefix)
+    m = np.eye(3)
+    for e in (*parents, entity):
+        m = m @ _affine(rrd, e)
     rows, cols = np.indices(img.shape)
-    local = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], axis=1) * s[:2]
-    c, si = math.cos(rot["angle"]), math.sin(rot["angle"])
-    xy = local @ np.array([[c, -si], [si, c]]).T + t[:2]
-    return xy, img.ravel()
+    pix = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5, np.ones(img.size)])
+    return (m @ pix)[:2].T, img.ravel()
+
+
+def _logged_maps(rrd: Rrd) -> dict[int, set[int]]:
+    """``{map id: {member node ids}}`` of the entities under ``world/local_maps``."""
+    maps: dict[int, set[int]] = defaultdict(set)
+    for e in rrd.entities:
+        parts = e.split("/")
+        if len(parts) > 2 and parts[:2] == ["world", "local_maps"]:
+            members = maps[int(parts[2])]
+            if len(parts) == 4:
+                members.add(int(parts[3]))
+    return maps
 
 
 def _on_obstacles(world: World, xy: np.ndarray, tol_cells: int = 2) -> float:
@@ -200,27 +246,49 @@ def _on_obstacles(world: World, xy: np.ndarray, tol_cells: int = 2) -> float:
 
 
 def test_local_maps_overlay_the_ground_truth(dfs_run: tuple[RunResult, Path, Rrd]) -> None:
-    """Occupied cells of every surviving map image, placed by its logged transform, lie on
-    true walls (noise off); the same cells with the rows flipped do not."""
+    """Every surviving map holds exactly its members' grids, each the node's own grid, sent
+    once, coloured by the map's annotation context; their occupied cells, placed by the
+    map's and the member's transforms, lie on true walls (noise off); the same cells with
+    the rows flipped do not."""
     res, _, rrd = dfs_run
-    assert res.strategy is not None
-    alive = sorted(res.strategy.atlas.maps)  # type: ignore[attr-defined]
-    gone = {int(e.rsplit("/", 1)[1]) for e in rrd.entities if e.startswith("world/local_maps/")}
-    gone -= set(alive)
-    for mid in gone:  # merged away: cleared
+    s: Any = res.strategy
+    atlas = s.atlas
+    logged = _logged_maps(rrd)
+    for mid in set(logged) - set(atlas.maps):  # merged away: cleared
         assert rrd.values(f"world/local_maps/{mid}", "Clear:is_recursive")
-    for mid in alive:
-        xy, cls = _image_to_world(rrd, f"world/local_maps/{mid}", "SegmentationImage")
-        occupied = xy[cls == 2]
-        assert len(occupied) > 20
-        assert _on_obstacles(res.world, occupied) > 0.9
-    # Negative control: the largest map, upside down.
-    mid = max(alive, key=lambda m: len(res.strategy.atlas.maps[m].poses))  # type: ignore[attr-defined]
-    entity = f"world/local_maps/{mid}"
-    fmt = rrd.last(entity, "SegmentationImage:format")[0]
-    xy, cls = _image_to_world(rrd, entity, "SegmentationImage")
-    flipped = cls.reshape(fmt["height"], fmt["width"])[::-1].ravel()
-    assert _on_obstacles(res.world, xy[flipped == 2]) < 0.8
+    assert set(atlas.maps) <= set(logged)
+    for mid, m in atlas.maps.items():
+        assert logged[mid] == set(m.poses)
+        assert rrd.values(f"world/local_maps/{mid}", "AnnotationContext:context")
+        occupied = []
+        for k in m.poses:
+            entity = f"world/local_maps/{mid}/{k}"
+            # One image per membership: optimisation only moves it, nothing re-renders it.
+            assert len(rrd.values(entity, "SegmentationImage:buffer")) == 1
+            # ... the known part of the node's own grid (unknown borders cropped).
+            own = atlas.grids[k].tristate() + 1
+            rows, cols = np.nonzero(own)
+            own = own[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1]
+            assert np.array_equal(_image(rrd, entity, "SegmentationImage"), own)
+            xy, cls = _image_to_world(
+                rrd, entity, "SegmentationImage", parents=(f"world/local_maps/{mid}",)
+            )
+            occupied.append(xy[cls == 2])
+        pts = np.concatenate(occupied)
+        assert len(pts) > 20
+        assert _on_obstacles(res.world, pts) > 0.9
+    # Negative control: the largest map, every member upside down.
+    mid = max(atlas.maps, key=lambda m: len(atlas.maps[m].poses))
+    flipped = []
+    for k in atlas.maps[mid].poses:
+        entity = f"world/local_maps/{mid}/{k}"
+        xy, cls = _image_to_world(
+            rrd, entity, "SegmentationImage", parents=(f"world/local_maps/{mid}",)
+        )
+        shape = _image(rrd, entity, "SegmentationImage").shape
+        cls = cls.reshape(shape)[::-1].ravel()
+        flipped.append(xy[cls == 2])
+    assert _on_obstacles(res.world, np.concatenate(flipped)) < 0.8
 
 
 def test_tree_nodes_labelled_by_id(dfs_run: tuple[RunResult, Path, Rrd]) -> None:
@@ -256,6 +324,14 @@ def test_true_trajectory_is_the_simulated_one(dfs_run: tuple[RunResult, Path, Rr
     # Noise off: the estimate, placed by the start pose, overlays the truth.
     est = np.array(rrd.last("world/trajectory/estimate", "LineStrips2D:strips")[0])
     assert est == pytest.approx(true, abs=0.1)
+    # The robot is a static disc placed by a transform: one per step, at the true pose.
+    poses = rrd.values("world/robot/true", "Transform3D:translation")
+    assert len(poses) == len(res.steps)
+    last = res.steps[-1]
+    m = _affine(rrd, "world/robot/true")
+    assert m[:2, 2] == pytest.approx([last["true_x"], last["true_y"]], abs=1e-4)
+    assert math.atan2(m[1, 0], m[0, 0]) == pytest.approx(last["true_theta"], abs=1e-4)
+    assert rrd.values("world/robot/true", "Points2D:positions") == [[[0.0, 0.0]]]
 
 
 def test_observer_does_not_change_the_run(dfs_run: tuple[RunResult, Path, Rrd]) -> None:
@@ -281,6 +357,61 @@ def test_sf_run_logs_the_global_map(tmp_path: Path) -> None:
     assert _on_obstacles(world, xy[cls == 2]) > 0.9
 
 
+def test_member_grids_move_only_beyond_the_tolerance(tmp_path: Path) -> None:
+    """A member's transform is re-sent only when it moved by more than half a cell in its
+    map; a member that leaves a map is cleared; an image goes out once per membership."""
+    from types import SimpleNamespace
+
+    import rerun as rr
+
+    from explore_slam.atlas import Atlas
+    from explore_slam.config import GridConfig
+    from explore_slam.grid import GridFrame, OccupancyGrid
+
+    res = 0.1
+    atlas = Atlas(GridConfig())
+    for node, x in ((1, 0.0), (2, 1.0)):
+        grid = OccupancyGrid.empty(GridFrame.around((0.0, 0.0), 1.0, res), GridConfig())
+        grid.logodds[4:9, 4:9] = -2.0  # free, with an occupied cell in the middle
+        grid.logodds[6, 6] = 2.0
+        atlas.add_node(node, grid, gtsam.Pose2(x, 0.0, 0.0))
+    atlas.merge_loop([1, 2], {2: gtsam.Pose2(1.0, 0.0, 0.0)})
+    path = tmp_path / "maps.rrd"
+    rec = rr.RecordingStream("test")
+    rec.set_sinks(rr.FileSink(path))
+    ob = RerunObserver(rec, _tiny(), gtsam.Pose2())
+    strategy = SimpleNamespace(atlas=atlas, res=res)
+    poses = atlas.maps[1].poses
+    for step, x in enumerate((1.0, 1.0 + 0.3 * res, 1.0 + 2.0 * res)):
+        poses[2] = gtsam.Pose2(x, 0.0, 0.0)
+        ob._at(step)
+        ob._log_local_maps(strategy)  # type: ignore[arg-type]
+    del poses[2]
+    ob._at(3)
+    ob._log_local_maps(strategy)  # type: ignore[arg-type]
+    ob.close()
+    rrd = Rrd(path)
+    moves = rrd.rows[("world/local_maps/1/2", "Transform3D:translation")]
+    assert [step for step, _, _ in moves] == [0, 2]
+    # Placed by the known part's corner: the grid's origin -1 m plus 4 cells.
+    assert moves[-1][2][0][0] == pytest.approx(1.0 + 2.0 * res - 1.0 + 4 * res)
+    assert len(rrd.values("world/local_maps/1/2", "SegmentationImage:buffer")) == 1
+    cleared = rrd.rows[("world/local_maps/1/2", "Clear:is_recursive")]
+    assert [step for step, _, _ in cleared] == [3]
+    assert "world/local_maps/2" not in rrd.entities  # merged before it was ever shown
+    assert not rrd.rows.get(("world/local_maps/1/1", "Clear:is_recursive"))
+
+
+def test_strips_array_matches_rerun_conversion() -> None:
+    import rerun.components as rrc
+
+    rng = np.random.default_rng(0)
+    strips = [rng.normal(size=(k, 2)) for k in (1, 4, 9)]
+    ref = rrc.LineStrip2DBatch([p.astype(np.float32) for p in strips]).as_arrow_array()
+    assert _strips_array(strips).equals(ref)
+    assert _strips_array([]).equals(rrc.LineStrip2DBatch([]).as_arrow_array())
+
+
 def test_create_rejects_bad_sinks(tmp_path: Path) -> None:
     world = _tiny()
     cfg = RunConfig(world="tiny", start=1)
@@ -296,6 +427,39 @@ def test_create_rejects_bad_sinks(tmp_path: Path) -> None:
         )
 
 
+def _straight_graph(n: int) -> PoseGraph:
+    """Keys 0..n-1 one metre apart on a line, exact odometry, batch marginals."""
+    g = PoseGraph(SlamConfig(optimizer="batch"))
+    g.add_prior(0, gtsam.Pose2())
+    for k in range(1, n):
+        g.add_odometry(k - 1, k, gtsam.Pose2(1.0, 0.0, 0.0), 1.0)
+    g.optimize()
+    return g
+
+
+def test_first_affected_key_keeps_exactly_the_unchanged_marginals() -> None:
+    """Against GTSAM's marginals: below the returned key nothing changes, and at least one
+    key at or above it does (the rule is not just 'everything')."""
+    g = _straight_graph(10)
+    loops = [(5, 7), (2, 4), (3, 6), (8, 9)]
+    seen = 0
+    for i, j in loops:
+        before = [g.covariance(k) for k in range(10)]
+        g.add_loop(i, j, gtsam.Pose2(float(j - i), 0.0, 0.0), np.diag([0.01, 0.01, 0.001]))
+        g.optimize()
+        first = _first_affected_key(g.loops, seen)
+        seen = g.n_loops
+        after = [g.covariance(k) for k in range(10)]
+        for k in range(first):
+            assert after[k] == pytest.approx(before[k], abs=1e-12), (i, j, k)
+        assert any(not np.allclose(after[k], before[k], atol=1e-9) for k in range(first, 10))
+    # Known answers: (5, 7) alone cuts at 5; (3, 6) overlaps (5, 7) and (2, 4): down to 2.
+    assert _first_affected_key([(5, 7)], 0) == 5
+    assert _first_affected_key([(5, 7), (2, 4), (3, 6)], 2) == 2
+    assert _first_affected_key([(5, 7), (2, 4), (3, 6), (8, 9)], 3) == 8
+    assert _first_affected_key([(5, 7)], -1) == 0
+
+
 def test_ellipses_known_answer() -> None:
     centers = np.array([[1.0, -2.0]])
     covs = np.array([[[4.0, 0.0], [0.0, 1.0]]])  # sigma_x = 2, sigma_y = 1
@@ -305,6 +469,18 @@ def test_ellipses_known_answer() -> None:
     rot = np.array([[0.0, -1.0], [1.0, 0.0]])  # the same ellipse turned 90 degrees
     pts = _ellipses(np.zeros((1, 2)), (rot @ covs[0] @ rot.T)[None], 2.0)[0]
     assert np.abs(pts[:, 1]).max() == pytest.approx(4.0, rel=1e-2)
+    # Random SPD matrices: every point lies on the 2-sigma contour of its covariance, and
+    # the polygon reaches 2 sqrt(largest eigenvalue) (numpy's eigh as the reference).
+    rng = np.random.default_rng(3)
+    m = rng.normal(size=(20, 2, 2))
+    covs = m @ np.transpose(m, (0, 2, 1)) + 0.01 * np.eye(2)
+    centers = rng.normal(size=(20, 2))
+    polys = _ellipses(centers, covs, 2.0)
+    for poly, cov, ctr in zip(polys, covs, centers, strict=True):
+        d = poly - ctr
+        assert np.einsum("pi,ij,pj->p", d, np.linalg.inv(cov), d) == pytest.approx(4.0)
+        reach = np.linalg.norm(d, axis=1).max()
+        assert reach == pytest.approx(2.0 * math.sqrt(np.linalg.eigvalsh(cov)[-1]), rel=1e-2)
 
 
 def test_saved_default_blueprint(dfs_run: tuple[RunResult, Path, Rrd]) -> None:

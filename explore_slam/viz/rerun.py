@@ -7,7 +7,9 @@ step index, one value per decision) and, when the experiment binds the simulatio
 
     world                      static Transform3D scale (1, -1, 1): y up on screen
     world/ground_truth         static image of the world (only read of the World)
-    world/local_maps/<id>      dfs: each map of the atlas, re-rendered only when it changes
+    world/local_maps/<id>      dfs: one map of the atlas, placed by its frame's current
+                               pose; its annotation context colours its members
+    world/local_maps/<id>/<n>  the grid of member node n (its own scan), placed in the map
     world/global_map           sf: the single global map
     world/frontiers/cells      frontier cells of the latest detection, one colour per segment
     world/frontiers/segments   their representative cells (Eq. 3)
@@ -26,30 +28,51 @@ Frames: everything under ``world`` is in the world's map frame, metres. Estimate
 quantities (the estimate frame is the start node's frame) are placed with the start pose,
 which is given (DESIGN.md), so they overlay the ground truth. A grid image maps pixel
 ``(col, row)`` to metres by a ``Transform3D`` (scale = resolution, translation = the
-metric corner of cell (0, 0)); since row 0 of every grid is its lowest ``y`` and a 2D view
-draws ``y`` down, the ``world`` root flips ``y`` once and no array is ever flipped.
+metric lower-left corner of its first cell); since row 0 of every grid is its lowest
+``y`` and a 2D view draws ``y`` down, the ``world`` root flips ``y`` once and no array is
+ever flipped.
 
-Logging is cheap: a map image is rendered and sent only when its members (or their
-relative poses, by more than half a cell) change; a pose-graph correction re-sends only
-its transform; tree, trajectories and ellipses are sent only when they changed.
+A merged map is shown as its member grids (the known part of each), in the map's colour,
+overlaid at their poses in the map: the atlas itself never re-rasterises a grid either
+(atlas.py). A robot is a static disc and arrow placed by a per-step transform.
+
+Logging is cheap, because Rerun's cost is per call and per component, not per point:
+
+- temporal rows are queued and sent column-wise, one ``send_columns`` call per entity
+  for many steps, every :data:`SEND_EVERY_S` seconds (a live viewer lags by that much)
+  and on :meth:`RerunObserver.close`; only images and static data are logged directly;
+- styling (colours, radii, draw orders) is logged once, static; each step sends data only;
+- a node's grid image is sent once per map it belongs to (when it is made, and when a
+  merge moves it into another map); an optimisation re-sends only the transforms of maps
+  and members that moved by more than :data:`PLACE_TOL_CELLS` (:data:`MEMBER_TOL_CELLS`)
+  cells;
+- tree nodes and edges are re-sent when the tree changed or a node moved by more than
+  that tolerance (labels only when nodes were added, colours only when states changed);
+  covariance ellipses likewise; pose marginals are recomputed only after a loop factor,
+  and only from the first key it can change (:func:`_first_affected_key`);
+- the events of one step go out as one batch;
+- at the end of the run, everything held back by the tolerance is sent exactly.
 """
 
 from __future__ import annotations
 
 import colorsys
+import functools
 import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 import gtsam
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+import rerun.components as rrc
 
 from explore_slam.errors import ConfigError
 from explore_slam.explorer import Observer, Outcome, Step
@@ -61,6 +84,7 @@ from explore_slam.strategies.shortest_frontier import ShortestFrontierStrategy
 from explore_slam.tree import NodeState
 
 if TYPE_CHECKING:
+    from explore_slam.atlas import Atlas
     from explore_slam.config import RunConfig
     from explore_slam.metrics import SeenMap
     from explore_slam.sim.simulation import Simulation
@@ -80,17 +104,31 @@ METRICS = {
     "travel_distance_m": "travel distance, odometry (m)",
     "ate_m": "ATE RMSE of arrivals (m)",
 }
-#: A map image is re-rendered when a member grid moved more than this many cells
-#: (translation, or rotation at the grid's corner) relative to the map's frame.
-RERENDER_CELLS = 0.5
-#: A map's transform is re-sent when it moved more than this (metres, or radians): 1 mm
-#: is far below a cell, and the pose graph moves every map a little at every step.
-_POSE_EPS = 1e-3
+#: A transform, a tree node or an ellipse is re-sent when what it places moved by more
+#: than this many grid cells since it was last sent (a quarter cell cannot be seen).
+PLACE_TOL_CELLS = 0.25
+#: The same for a member grid's pose within its map, which changes only as the pose graph
+#: bends the map: half a cell, the threshold at which maps used to be re-rendered.
+MEMBER_TOL_CELLS = 0.5
+#: Distinct map colours: map ``id`` is drawn in hue ``id % MAP_HUES`` (golden-ratio hues;
+#: one annotation context per hue, built once and re-logged on each new map).
+MAP_HUES = 16
+#: Temporal data is queued and sent column-wise at most this often (wall seconds): how
+#: late a live viewer may show a step. Rerun's Python cost is per call (~50-150 us), so
+#: sending each entity's rows of many steps in one ``send_columns`` call is what makes
+#: logging cheap; :meth:`RerunObserver.close` sends what is left.
+SEND_EVERY_S = 1.0
+#: A queued group with fewer rows than this is sent row by row (``rec.log``): a
+#: ``send_columns`` call (and its chunk in the file) costs about four ``log`` calls.
+_MIN_COLUMN_ROWS = 4
+#: Alpha of a member grid's free cells: a map's members overlap, and their washes add up.
+_MEMBER_FREE_ALPHA = 35
 #: Points per covariance ellipse.
 _ELLIPSE_POINTS = 32
 #: Ellipse size in standard deviations (2-sigma: ~86% of a 2D Gaussian's mass).
 _ELLIPSE_SIGMAS = 2.0
 
+_STATE_ORDER = (NodeState.VISITED, NodeState.UNVISITED, NodeState.RETIRED)
 _STATE_COLORS = {
     NodeState.VISITED: (40, 160, 60),
     NodeState.UNVISITED: (240, 140, 0),
@@ -105,6 +143,126 @@ _PLAN_COLOR = (30, 170, 200)
 # Draw orders: larger is on top.
 _Z_TRUTH, _Z_MAPS, _Z_COV, _Z_EDGES, _Z_TRAJ, _Z_FRONT = -20.0, -10.0, 5.0, 10.0, 15.0, 20.0
 _Z_PLAN, _Z_NODES, _Z_LOOPS, _Z_ROBOT = 22.0, 30.0, 35.0, 40.0
+
+# Component batches built directly (see _segmentation_batches, _transform_batches,
+# _strips_array): the archetypes' own converters cost two to eight times as much.
+#: Rerun's arrow type of a batch of line strips (list of 2D float32 points).
+_STRIP_TYPE = rrc.LineStrip2DBatch([]).as_arrow_array().type
+_BUFFER = rr.SegmentationImage.descriptor_buffer()
+_FORMAT = rr.SegmentationImage.descriptor_format()
+_MAP_STYLE = [
+    rrc.OpacityBatch(1.0).described(rr.SegmentationImage.descriptor_opacity()),
+    rrc.DrawOrderBatch(_Z_MAPS).described(rr.SegmentationImage.descriptor_draw_order()),
+]
+_TRANSLATION = rr.Transform3D.descriptor_translation()
+_QUATERNION = rr.Transform3D.descriptor_quaternion()
+_SCALE = rr.Transform3D.descriptor_scale()
+
+
+def _pack(rgba: tuple[int, ...]) -> int:
+    """0xRRGGBBAA (alpha 255 if not given): Rerun's colour layout, its cheapest input."""
+    r, g, b, *a = rgba
+    return (r << 24) | (g << 16) | (b << 8) | (a[0] if a else 255)
+
+
+def _packed(*colors: tuple[int, ...]) -> np.ndarray:
+    return np.array([_pack(c) for c in colors], dtype=np.uint32)
+
+
+#: Packed colour per state code (the index of the state in ``_STATE_ORDER``).
+_STATE_PACKED = _packed(*(_STATE_COLORS[s] for s in _STATE_ORDER))
+_STATE_CODE = {s: i for i, s in enumerate(_STATE_ORDER)}
+
+
+@dataclass
+class _Rows:
+    steps: list[int] = field(default_factory=list)
+    sims: list[float] = field(default_factory=list)
+    values: list[tuple[Any, ...]] = field(default_factory=list)
+
+
+class _Columns:
+    """Temporal rows queued per entity and component group, sent with ``rr.send_columns``.
+
+    :meth:`add` queues one row (the batches of some fields of one archetype, all of one
+    length) at the current ``step`` (and ``sim_time``, if set); :meth:`send` sends each
+    group as one chunk. Rows keep their order within a group, so of two rows of a group at
+    the same step the later wins, as with ``rec.log``; a field logged in two groups at the
+    same step must be separated by a :meth:`send` (the observer does so before its final
+    exact pass).
+    """
+
+    def __init__(self, rec: rr.RecordingStream):
+        self.rec = rec
+        self.step = 0
+        self.sim: float | None = None
+        self._groups: dict[tuple[str, Any, tuple[str, ...], bool], _Rows] = {}
+        self._sent_at = time.perf_counter()
+
+    def add(self, entity: str, archetype: Any, **fields: Any) -> None:
+        key = (entity, archetype, tuple(fields), self.sim is not None)
+        rows = self._groups.get(key)
+        if rows is None:
+            rows = self._groups[key] = _Rows()
+        rows.steps.append(self.step)
+        if self.sim is not None:
+            rows.sims.append(self.sim)
+        rows.values.append(tuple(fields.values()))
+
+    def send_if_due(self) -> None:
+        if time.perf_counter() - self._sent_at >= SEND_EVERY_S:
+            self.send()
+
+    def send(self) -> None:
+        for (entity, archetype, names, timed), rows in self._groups.items():
+            if len(rows.steps) < _MIN_COLUMN_ROWS:
+                for j, values in enumerate(rows.values):
+                    self.rec.set_time("step", sequence=rows.steps[j])
+                    if timed:
+                        self.rec.set_time("sim_time", duration=rows.sims[j])
+                    fields = dict(zip(names, values, strict=True))
+                    if archetype is rr.Transform3D:  # the most frequent single rows
+                        self.rec.log(entity, _transform_batches(**fields))
+                    else:
+                        self.rec.log(entity, archetype.from_fields(**fields))
+                continue
+            lengths = [len(v[0]) for v in rows.values]
+            data = {n: _concat([v[i] for v in rows.values]) for i, n in enumerate(names)}
+            indexes = [rr.TimeColumn("step", sequence=np.asarray(rows.steps, dtype=np.int64))]
+            if timed:  # nanoseconds, rounded as rec.set_time rounds them
+                nanos = np.round(np.asarray(rows.sims) * 1e9).astype("timedelta64[ns]")
+                indexes.append(rr.TimeColumn("sim_time", duration=nanos))
+            if archetype is rr.Transform3D:
+                columns: Any = [b.partition(lengths) for b in _transform_batches(**data)]
+            else:
+                if isinstance(data.get("strips"), list):
+                    data["strips"] = _strips_array(data["strips"])
+                columns = archetype.columns(**data).partition(lengths)
+            rr.send_columns(entity, indexes=indexes, columns=columns, recording=self.rec)
+        self._groups.clear()
+        self._sent_at = time.perf_counter()
+        self.rec.set_time("step", sequence=self.step)  # back to now, for direct logs
+        if self.sim is not None:
+            self.rec.set_time("sim_time", duration=self.sim)
+
+
+def _strips_array(strips: list[np.ndarray]) -> pa.Array:
+    """Line strips ((k_i, 2) arrays) as Rerun's arrow type, without its per-strip Python."""
+    sizes = np.array([len(p) for p in strips], dtype=np.int32)
+    offsets = pa.array(np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32))
+    if len(strips):
+        flat = np.concatenate([np.asarray(p, dtype=np.float32).reshape(-1, 2) for p in strips])
+    else:
+        flat = np.zeros((0, 2), np.float32)
+    points = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel()), type=_STRIP_TYPE.value_type)
+    return pa.ListArray.from_arrays(offsets, points, type=_STRIP_TYPE)
+
+
+def _concat(batches: list[Any]) -> Any:
+    """One column's batches end to end: arrays of one trailing shape stay one array."""
+    if all(isinstance(b, np.ndarray) for b in batches):
+        return np.concatenate(batches)
+    return [item for b in batches for item in b]
 
 
 def default_blueprint() -> rrb.Blueprint:
@@ -132,13 +290,20 @@ def default_blueprint() -> rrb.Blueprint:
 
 
 @dataclass
-class _MapState:
-    members: dict[int, gtsam.Pose2]
-    """Pose of each member's grid in the map's render frame, when last rendered."""
-    corner: gtsam.Pose2
-    """Render frame's cell (0, 0) corner in the reference grid frame, when last rendered."""
+class _MapView:
+    """What was last sent for one atlas map (``world/local_maps/<id>``)."""
+
+    hue: int
     placed: gtsam.Pose2 | None = None
-    """World pose of the image's cell (0, 0) corner, as last sent."""
+    """World pose of the map's frame, as last sent."""
+    reach_m: float = 0.0
+    """Farthest point of any member grid from the map frame's origin (metres)."""
+    ids: list[int] = field(default_factory=list)
+    """Member nodes, in the map's order (Algorithm 1 only ever appends)."""
+    sent: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
+    """(n, 3) pose (x, y, theta) of each member node in the map frame, as last sent."""
+    reach: np.ndarray = field(default_factory=lambda: np.empty(0))
+    """(n,) farthest point of each member's image from its node (metres)."""
 
 
 class RerunObserver(Observer):
@@ -170,6 +335,10 @@ class RerunObserver(Observer):
         self._sim_time: Callable[[], float] | None = None
         self._coverage: Callable[[], float] | None = None
         self._closed = False
+        self._dfs_styled = False
+        self._texts: list[str] = []
+        self._levels: list[str] = []
+        self._cols = _Columns(rec)
         self._reset()
         self._log_static(world)
 
@@ -270,6 +439,8 @@ class RerunObserver(Observer):
         if self._closed:
             return
         self._closed = True
+        self._flush_events()
+        self._cols.send()
         try:
             self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
         except RuntimeError as exc:  # e.g. no viewer at the --connect URL: keep the run
@@ -286,7 +457,7 @@ class RerunObserver(Observer):
     # ------------------------------------------------------------- events
     def on_start(self, strategy: Strategy) -> None:
         self._reset()
-        self.rec.set_time("step", sequence=0)
+        self._at(0)
         s = self.start
         self._event(
             f"start: planner {strategy.name} at ({s.x():.2f}, {s.y():.2f}, {s.theta():.2f})"
@@ -294,20 +465,22 @@ class RerunObserver(Observer):
 
     def on_step(self, step: Step, strategy: Strategy) -> None:
         k = step.step
-        self.rec.set_time("step", sequence=k)
-        if self._sim_time is not None:
-            self.rec.set_time("sim_time", duration=self._sim_time())
+        self._at(k)
         estimates = strategy.arrival_estimates()
-        here = estimates[-1]
-        self._log_robot("world/robot/estimate", self.start.compose(here), _EST_COLOR)
+        self._log_robot("world/robot/estimate", self.start.compose(estimates[-1]), _EST_COLOR)
         if self._true_pose is not None:
             true = self._true_pose()
             self._true_traj.append(true)
+            self._true_xy.append((true.x(), true.y()))
             self._log_robot("world/robot/true", true, _TRUE_COLOR)
-            self._strip("world/trajectory/true", _poses_xy(self._true_traj), _TRUE_COLOR)
-        self._strip("world/trajectory/estimate", self._world_xy(_poses_xy(estimates)), _EST_COLOR)
-        odo = self._world_xy(_poses_xy(strategy.odometry_estimates()))
-        self._strip("world/trajectory/odometry", odo, _ODOM_COLOR)
+            self._strip("world/trajectory/true", np.array(self._true_xy))
+        self._strip("world/trajectory/estimate", self._world_xy(_poses_xy(estimates)))
+        odo = strategy.odometry_estimates()  # dead reckoning: only ever appended to
+        if len(odo) < len(self._odo_xy):
+            self._odo_xy.clear()
+        new = self._world_xy(_poses_xy(odo[len(self._odo_xy) :]))
+        self._odo_xy.extend(map(tuple, new))
+        self._strip("world/trajectory/odometry", np.array(self._odo_xy))
         self._log_plan(step)
         if isinstance(strategy, LocalTreeStrategy):
             self._log_tree_step(step, strategy)
@@ -325,22 +498,29 @@ class RerunObserver(Observer):
 
     def on_move(self, step: Step, strategy: Strategy) -> None:
         self._travel_m += step.distance_m
-        self.rec.set_time("step", sequence=step.step)
-        if self._sim_time is not None:
-            self.rec.set_time("sim_time", duration=self._sim_time())
         text = f"step {step.step}: moved {step.distance_m:.2f} m"
         if step.contact:
             self._event(text + " and touched an obstacle", "WARN")
         else:
             self._event(text, "DEBUG")
+        # The step's events go out in one batch, stamped where the move starts.
+        self._at(step.step)
         self._scalar("travel_distance_m", self._travel_m)
 
     def on_finish(self, outcome: Outcome, strategy: Strategy) -> None:
+        self._cols.send()  # the exact rows below must come after the queued ones
+        if isinstance(strategy, LocalTreeStrategy):
+            # What the tolerances held back, sent exactly: the last state is the final one.
+            world = self._node_poses(strategy)
+            self._log_local_maps(strategy, exact=True)
+            self._log_tree(strategy, world, exact=True)
+            self._log_covariances(strategy, world, exact=True)
         self._event(
             f"finished: {outcome.status} ({outcome.reason}) after {len(outcome.steps)} steps, "
             f"{outcome.travel_m:.1f} m, {strategy.n_nodes} nodes, "
             f"{strategy.n_loop_closures} loop closures"
         )
+        self._flush_events()
 
     # ------------------------------------------------------------ static
     def _log_static(self, world: World) -> None:
@@ -351,19 +531,76 @@ class RerunObserver(Observer):
         ox, oy = world.origin
         rec.log(
             "world/ground_truth",
-            _grid_transform(gtsam.Pose2(ox, oy, 0.0), world.resolution),
+            _pose_transform(gtsam.Pose2(ox, oy, 0.0), world.resolution),
             rr.Image(img, color_model="L", draw_order=_Z_TRUTH),
             static=True,
         )
         for name, label in METRICS.items():
             rec.log(f"metrics/{name}", rr.SeriesLines(names=label), static=True)
+        # Styling, once: every later log of these entities carries data only.
+        for path, color, radius, z in (
+            ("world/trajectory/true", _TRUE_COLOR, 0.03, _Z_TRAJ),
+            ("world/trajectory/estimate", _EST_COLOR, 0.03, _Z_TRAJ),
+            ("world/trajectory/odometry", _ODOM_COLOR, 0.03, _Z_TRAJ),
+            ("world/robot/plan", _PLAN_COLOR, 0.04, _Z_PLAN),
+        ):
+            rec.log(
+                path,
+                rr.LineStrips2D.from_fields(colors=_packed(color), radii=radius, draw_order=z),
+                static=True,
+            )
+        rec.log(
+            "world/frontiers/cells",
+            rr.Points2D.from_fields(radii=0.05, draw_order=_Z_FRONT),
+            static=True,
+        )
+        rec.log(
+            "world/frontiers/segments",
+            rr.Points2D.from_fields(radii=0.12, draw_order=_Z_FRONT + 1),
+            static=True,
+        )
+
+    def _log_dfs_static(self) -> None:
+        """The styling of the entities only the local-tree strategy has (once per recording)."""
+        if self._dfs_styled:
+            return
+        self._dfs_styled = True
+        rec = self.rec
+        rec.log(
+            "world/covariance",
+            rr.LineStrips2D.from_fields(colors=_packed(_COV_COLOR), radii=0.015, draw_order=_Z_COV),
+            static=True,
+        )
+        rec.log(
+            "world/loops",
+            rr.LineStrips2D.from_fields(
+                colors=_packed(_LOOP_COLOR), radii=0.08, show_labels=True, draw_order=_Z_LOOPS
+            ),
+            static=True,
+        )
+        rec.log(
+            "world/tree/nodes",
+            rr.Points2D.from_fields(radii=0.12, show_labels=True, draw_order=_Z_NODES),
+            static=True,
+        )
+        rec.log(
+            "world/tree/edges", rr.LineStrips2D.from_fields(radii=0.025, draw_order=_Z_EDGES),
+            static=True,
+        )  # fmt: skip
 
     def _reset(self) -> None:
         self._travel_m = 0.0
         self._true_traj: list[gtsam.Pose2] = []
-        self._maps: dict[int, _MapState] = {}
+        self._true_xy: list[tuple[float, float]] = []
+        self._odo_xy: list[tuple[float, float]] = []
+        self._robots: set[str] = set()
+        self._maps: dict[int, _MapView] = {}
+        self._grids: dict[int, tuple[gtsam.Pose2, list[Any], float]] = {}
         self._sent: dict[str, bytes] = {}
         self._states: dict[int, NodeState] = {}
+        self._tree_topo: tuple[bytes, bytes] | None = None
+        self._tree_xy: np.ndarray | None = None
+        self._tree_codes: np.ndarray | None = None
         self._n_loops = 0
         self._loop_shown = False
         self._frontier_src: object = None
@@ -371,8 +608,25 @@ class RerunObserver(Observer):
         self._global_frame: GridFrame | None = None
         self._cov_body: dict[int, np.ndarray] = {}
         self._cov_loops = -1
+        self._cov_sent: np.ndarray | None = None
+        self._res = 0.0
 
     # ---------------------------------------------------------- helpers
+    def _at(self, step: int) -> None:
+        """Send the pending events at the current time, then move to ``step`` (and to the
+        simulation's clock, when bound)."""
+        self._flush_events()
+        self._cols.step = step
+        self.rec.set_time("step", sequence=step)
+        if self._sim_time is not None:
+            self._cols.sim = self._sim_time()
+            self.rec.set_time("sim_time", duration=self._cols.sim)
+        self._cols.send_if_due()
+
+    def _tol(self, exact: bool) -> float:
+        """Placement tolerance (metres); 0 to send any change."""
+        return 0.0 if exact else PLACE_TOL_CELLS * self._res
+
     def _world_xy(self, xy: np.ndarray) -> np.ndarray:
         """(N, 2) estimate-frame points to the world frame through the start pose."""
         return _transform_xy(self.start, xy)
@@ -385,59 +639,76 @@ class RerunObserver(Observer):
         self._sent[path] = sig
         return True
 
-    def _strip(self, path: str, xy: np.ndarray, color: tuple[int, int, int]) -> None:
+    def _strip(self, path: str, xy: np.ndarray) -> None:
+        """One line strip (styled once in :meth:`_log_static`), sent if it changed."""
         xy = np.asarray(xy, dtype=np.float32).reshape(-1, 2)
-        if not self._changed(path, xy):
-            return
-        self.rec.log(path, rr.LineStrips2D([xy], colors=[color], radii=0.03, draw_order=_Z_TRAJ))
+        if self._changed(path, xy):
+            self._cols.add(path, rr.LineStrips2D, strips=[xy] if len(xy) else [])
 
     def _log_robot(self, path: str, pose: gtsam.Pose2, color: tuple[int, int, int]) -> None:
-        r = self.robot_radius_m
-        xy = [[pose.x(), pose.y()]]
-        head = [[2.0 * r * math.cos(pose.theta()), 2.0 * r * math.sin(pose.theta())]]
-        self.rec.log(
+        """The robot as a static disc and heading arrow, placed by a transform."""
+        if path not in self._robots:
+            self._robots.add(path)
+            r = self.robot_radius_m
+            self.rec.log(
+                path,
+                rr.Points2D([[0.0, 0.0]], radii=r, colors=[(*color, 160)], draw_order=_Z_ROBOT),
+                rr.Arrows2D(
+                    origins=[[0.0, 0.0]],
+                    vectors=[[2.0 * r, 0.0]],
+                    colors=[color],
+                    radii=0.03,
+                    draw_order=_Z_ROBOT,
+                ),
+                static=True,
+            )
+        self._add_pose(path, pose)
+
+    def _add_pose(self, path: str, pose: gtsam.Pose2) -> None:
+        """Queue a transform to ``pose`` (translation and rotation; the scale is kept)."""
+        half = 0.5 * pose.theta()
+        self._cols.add(
             path,
-            rr.Points2D(xy, radii=r, colors=[(*color, 160)], draw_order=_Z_ROBOT),
-            rr.Arrows2D(origins=xy, vectors=head, colors=[color], radii=0.03, draw_order=_Z_ROBOT),
+            rr.Transform3D,
+            translation=np.array([[pose.x(), pose.y(), 0.0]]),
+            quaternion=np.array([[0.0, 0.0, math.sin(half), math.cos(half)]]),
         )
 
     def _log_plan(self, step: Step) -> None:
         d = step.decision
         if d.kind == DONE or len(d.waypoints) < 2:
-            pts = np.zeros((0, 2), dtype=np.float32)
+            pts = np.zeros((0, 2))
         else:
-            pts = self._world_xy(np.asarray(d.waypoints, dtype=float)).astype(np.float32)
-        if self._changed("world/robot/plan", pts):
-            strips = [pts] if len(pts) else []
-            self.rec.log(
-                "world/robot/plan",
-                rr.LineStrips2D(strips, colors=[_PLAN_COLOR], radii=0.04, draw_order=_Z_PLAN),
-            )
+            pts = self._world_xy(np.asarray(d.waypoints, dtype=float))
+        self._strip("world/robot/plan", pts)
 
     def _scalar(self, name: str, value: float) -> None:
         if math.isfinite(value):
-            self.rec.log(f"metrics/{name}", rr.Scalars(float(value)))
+            self._cols.add(f"metrics/{name}", rr.Scalars, scalars=np.array([float(value)]))
 
     def _event(self, text: str, level: str = "INFO") -> None:
-        self.rec.log("events", rr.TextLog(text, level=level))
+        """Queue an ``events`` line; the queue goes out as one batch (:meth:`_flush_events`)."""
+        self._texts.append(text)
+        self._levels.append(level)
+
+    def _flush_events(self) -> None:
+        if self._texts:
+            self._cols.add("events", rr.TextLog, text=self._texts, level=self._levels)
+            self._texts, self._levels = [], []
 
     def _log_frontiers(self, segments: list[np.ndarray], representatives: np.ndarray) -> None:
         """``segments``: world-frame (k_i, 2) cells per segment; ``representatives`` (m, 2)."""
         if segments:
             cells = np.concatenate(segments).astype(np.float32)
-            ids = np.concatenate([np.full(len(c), i) for i, c in enumerate(segments)])
-            colors = _palette(len(segments))[ids]
+            sizes = [len(c) for c in segments]
+            colors = np.repeat(_palette(len(segments)), sizes)
         else:
             cells = np.zeros((0, 2), np.float32)
-            colors = np.zeros((0, 3), np.uint8)
-        self.rec.log(
-            "world/frontiers/cells",
-            rr.Points2D(cells, colors=colors, radii=0.05, draw_order=_Z_FRONT),
-        )
+            colors = np.zeros(0, np.uint32)
+        self._cols.add("world/frontiers/cells", rr.Points2D, positions=cells, colors=colors)
         reps = np.asarray(representatives, dtype=np.float32).reshape(-1, 2)
-        self.rec.log(
-            "world/frontiers/segments",
-            rr.Points2D(reps, colors=_palette(len(reps)), radii=0.12, draw_order=_Z_FRONT + 1),
+        self._cols.add(
+            "world/frontiers/segments", rr.Points2D, positions=reps, colors=_palette(len(reps))
         )
         self._frontier_shown = len(cells) > 0 or len(reps) > 0
 
@@ -447,84 +718,154 @@ class RerunObserver(Observer):
 
     # ------------------------------------------------------------ dfs
     def _log_tree_step(self, step: Step, s: LocalTreeStrategy) -> None:
+        self._log_dfs_static()
+        self._res = s.res
+        world = self._node_poses(s)
         self._log_local_maps(s)
-        self._log_tree(s)
+        self._log_tree(s, world)
         self._log_dfs_frontiers(step, s)
         self._log_loops(s)
-        self._log_covariances(s)
+        self._log_covariances(s, world)
 
-    def _log_local_maps(self, s: LocalTreeStrategy) -> None:
-        """Each atlas map as an image: rendered when it changes, re-placed when it moves."""
+    def _node_poses(self, s: LocalTreeStrategy) -> dict[int, gtsam.Pose2]:
+        """Each visited node's first-arrival pose in the world frame (through the start)."""
+        return {n: self.start.compose(s.graph.pose(k)) for n, k in s.node_key.items()}
+
+    def _grid(self, atlas: Atlas, node: int) -> tuple[gtsam.Pose2, list[Any], float]:
+        """A node's image, once: the pose of its lower-left corner in the node's frame, the
+        image as ready component batches (the known part of the grid, (rows, cols) uint8
+        tri-state + 1, row 0 = lowest y) and its farthest point from the node (metres). A
+        node's grid never changes after it is made (atlas.py), so its image is converted
+        once and a merge that moves it into another map re-sends the same batches."""
+        got = self._grids.get(node)
+        if got is None:
+            g = atlas.grids[node]
+            classes, (r0, c0) = _crop_known(_classes(g))
+            res = g.frame.resolution
+            x0, y0 = g.frame.origin[0] + c0 * res, g.frame.origin[1] + r0 * res
+            offset = atlas.grid_poses[node].compose(gtsam.Pose2(x0, y0, 0.0))
+            reach = math.hypot(offset.x(), offset.y()) + res * math.hypot(*classes.shape)
+            got = (offset, _segmentation_batches(classes), reach)
+            self._grids[node] = got
+        return got
+
+    def _log_local_maps(self, s: LocalTreeStrategy, *, exact: bool = False) -> None:
+        """Each atlas map as its member grids: an image per member and map, sent once; the
+        map's frame and the members' poses in it re-sent when they moved (tolerance)."""
         atlas = s.atlas
-        res = s.res
-        for mid in [m for m in self._maps if m not in atlas.maps]:
-            self.rec.log(f"world/local_maps/{mid}", rr.Clear(recursive=True))
+        tol = self._tol(exact)
+        member_tol = 0.0 if exact else MEMBER_TOL_CELLS * s.res
+        for mid in [m for m in self._maps if m not in atlas.maps]:  # merged away
+            self._cols.add(f"world/local_maps/{mid}", rr.Clear, is_recursive=[True])
             del self._maps[mid]
         for mid, m in atlas.maps.items():
-            # Render frame: the reference node's grid frame (axis-aligned with the estimate
-            # frame as it was when that node was made, so member grids barely resample).
-            to_ref = atlas.grid_poses[m.reference].inverse()
-            members = {
-                k: to_ref.compose(p).compose(atlas.grid_poses[k]) for k, p in m.poses.items()
-            }
-            state = self._maps.get(mid)
             path = f"world/local_maps/{mid}"
-            if state is None or _needs_render(state.members, members, atlas, res):
-                frame = _cover(members, {k: atlas.grids[k].frame for k in members}, res)
-                placed = [(k, p) for k, p in m.poses.items()]
-                grid = atlas.render(placed, atlas.grid_poses[m.reference], frame)
-                corner = gtsam.Pose2(frame.origin[0], frame.origin[1], 0.0)
-                if state is None:
-                    self.rec.log(path, rr.AnnotationContext(_map_classes(_map_hue(mid))))
-                elif set(state.members) != set(members):
-                    self._event(f"map {mid} now holds nodes {sorted(members)}", "DEBUG")
-                self.rec.log(path, _segmentation(grid))
-                state = _MapState(members, corner)
-                self._maps[mid] = state
-            # Pose of the image's corner in the world: start * map frame * reference grid.
-            ref_grid = atlas.frame_pose[mid].compose(atlas.grid_poses[m.reference])
-            placed_world = self.start.compose(ref_grid).compose(state.corner)
-            if state.placed is None or not _same_pose(state.placed, placed_world):
-                self.rec.log(path, _grid_transform(placed_world, res))
-                state.placed = placed_world
+            view = self._maps.get(mid)
+            if view is None:
+                view = self._maps[mid] = _MapView(hue=mid % MAP_HUES)
+                self.rec.log(path, _hue_context(view.hue))
+            ids = list(m.poses)
+            if ids[: len(view.ids)] != view.ids:  # members left or were reordered
+                self._forget_members(view, path, ids)
+                known = set(view.ids)
+                ids = view.ids + [k for k in ids if k not in known]
+            poses = [m.poses[k] for k in ids]
+            cur = np.array([(p.x(), p.y(), p.theta()) for p in poses]).reshape(-1, 3)
+            n_old = len(view.ids)
+            if n_old:
+                # How far any point of a member's image moved: |dt| + |dtheta| * reach.
+                d = cur[:n_old] - view.sent
+                dtheta = np.abs((d[:, 2] + math.pi) % (2.0 * math.pi) - math.pi)
+                moved = np.flatnonzero(
+                    np.hypot(d[:, 0], d[:, 1]) + dtheta * view.reach > member_tol
+                )
+                for i in moved:
+                    k = ids[i]
+                    self._add_pose(f"{path}/{k}", poses[i].compose(self._grid(atlas, k)[0]))
+                view.sent[moved] = cur[moved]
+            if len(ids) > n_old:
+                if n_old:
+                    self._event(f"map {mid} now holds nodes {sorted(ids)}", "DEBUG")
+                reach = []
+                for j in range(n_old, len(ids)):
+                    offset, image, reach_k = self._grid(atlas, ids[j])
+                    placed = poses[j].compose(offset)
+                    res = atlas.grids[ids[j]].frame.resolution
+                    self.rec.log(f"{path}/{ids[j]}", [*image, *_pose_transform(placed, res)])
+                    reach.append(reach_k)
+                    view.reach_m = max(view.reach_m, math.hypot(cur[j, 0], cur[j, 1]) + reach_k)
+                view.ids = ids
+                view.sent = np.concatenate([view.sent, cur[n_old:]])
+                view.reach = np.concatenate([view.reach, reach])
+            frame = self.start.compose(atlas.frame_pose[mid])
+            if view.placed is None or _moved(view.placed, frame, view.reach_m) > tol:
+                self._add_pose(path, frame)
+                view.placed = frame
 
-    def _log_tree(self, s: LocalTreeStrategy) -> None:
+    def _forget_members(self, view: _MapView, path: str, ids: list[int]) -> None:
+        """Clear the members of ``view`` that are no longer among ``ids`` (Algorithm 1 never
+        does this; kept so the entity tree cannot go stale) and keep the others' state."""
+        present = set(ids)
+        keep = [j for j, k in enumerate(view.ids) if k in present]
+        for k in set(view.ids) - present:
+            self._cols.add(f"{path}/{k}", rr.Clear, is_recursive=[True])
+        view.ids = [view.ids[j] for j in keep]
+        view.sent, view.reach = view.sent[keep], view.reach[keep]
+
+    def _log_tree(
+        self, s: LocalTreeStrategy, world: dict[int, gtsam.Pose2], *, exact: bool = False
+    ) -> None:
+        """Nodes and edges, re-sent when the tree changed or a node moved (tolerance).
+        ``world``: the visited nodes' world poses (:meth:`_node_poses`)."""
         tree = s.tree
         ids = sorted(tree.nodes)
-        xy = self._world_xy(np.array([s.node_position(i) for i in ids], dtype=float))
-        xy = xy.astype(np.float32)
-        states = [tree.nodes[i].state for i in ids]
-        for i, st in zip(ids, states, strict=True):
-            old = self._states.get(i)
-            if st is NodeState.RETIRED and old is not NodeState.RETIRED:
-                reason = tree.nodes[i].retired_reason or "retired"
-                self._event(f"node {i} retired: {reason}")
-            self._states[i] = st
-        codes = np.array([list(NodeState).index(st) for st in states], dtype=np.int8)
-        if not self._changed("world/tree/nodes", xy, codes):
-            return
-        colors = [_STATE_COLORS[st] for st in states]
-        self.rec.log(
-            "world/tree/nodes",
-            rr.Points2D(
-                xy,
-                radii=0.12,
-                colors=colors,
-                labels=[str(i) for i in ids],
-                show_labels=True,
-                draw_order=_Z_NODES,
-            ),
-        )
         index = {i: j for j, i in enumerate(ids)}
-        children = [i for i in ids if tree.nodes[i].parent is not None]
-        parents = [index[tree.nodes[i].parent] for i in children]  # type: ignore[index]
-        # (n, 2, 2) parent -> child segments: one array, rerun's fast path.
-        strips = np.stack([xy[parents], xy[[index[i] for i in children]]], axis=1)
-        edge_colors = [_STATE_COLORS[tree.nodes[i].state] for i in children]
-        self.rec.log(
-            "world/tree/edges",
-            rr.LineStrips2D(strips, colors=edge_colors, radii=0.025, draw_order=_Z_EDGES),
+        xy = np.empty((len(ids), 2))
+        codes = np.empty(len(ids), dtype=np.int8)
+        parents = np.full(len(ids), -1, dtype=np.int64)
+        for j, i in enumerate(ids):
+            n = tree.nodes[i]
+            p = world.get(i)
+            if p is None:  # unvisited: where its parent's Edge- predicts it
+                assert n.parent is not None and n.edge_minus is not None
+                p = world[n.parent].compose(n.edge_minus.pose)
+            xy[j] = (p.x(), p.y())
+            codes[j] = _STATE_CODE[n.state]
+            if n.parent is not None:
+                parents[j] = index[n.parent]
+            old = self._states.get(i)
+            if n.state is NodeState.RETIRED and old is not NodeState.RETIRED:
+                self._event(f"node {i} retired: {n.retired_reason or 'retired'}")
+            self._states[i] = n.state
+        xy = xy.astype(np.float32)
+        topo = (np.array(ids, dtype=np.int64).tobytes(), parents.tobytes())
+        grown = topo != self._tree_topo
+        moved = (
+            grown
+            or self._tree_xy is None
+            or float(np.abs(xy - self._tree_xy).max(initial=0.0)) > self._tol(exact)
         )
+        recolored = grown or self._tree_codes is None or not np.array_equal(codes, self._tree_codes)
+        if not (moved or recolored):
+            return
+        child = np.flatnonzero(parents >= 0)
+        nodes: dict[str, Any] = {}
+        edges: dict[str, Any] = {}
+        if moved:
+            nodes["positions"] = xy
+            # (n, 2, 2) parent -> child segments: one array, rerun's fast path.
+            edges["strips"] = np.stack([xy[parents[child]], xy[child]], axis=1)
+            self._tree_xy = xy
+        if grown:
+            nodes["labels"] = [str(i) for i in ids]
+            self._tree_topo = topo
+        if recolored:
+            nodes["colors"] = _STATE_PACKED[codes]
+            edges["colors"] = _STATE_PACKED[codes[child]]
+            self._tree_codes = codes
+        self._cols.add("world/tree/nodes", rr.Points2D, **nodes)
+        if len(child) or grown:
+            self._cols.add("world/tree/edges", rr.LineStrips2D, **edges)
 
     def _log_dfs_frontiers(self, step: Step, s: LocalTreeStrategy) -> None:
         """The frontier detection of this step's new node (Sec. 3.1), in its grid frame."""
@@ -548,7 +889,7 @@ class RerunObserver(Observer):
         self._n_loops = len(s.loops)
         if not new:
             if self._loop_shown:
-                self.rec.log("world/loops", rr.LineStrips2D([]))
+                self._cols.add("world/loops", rr.LineStrips2D, strips=[], labels=[])
                 self._loop_shown = False
             return
         strips, labels = [], []
@@ -558,54 +899,54 @@ class RerunObserver(Observer):
             strips.append(xy.astype(np.float32))
             labels.append(lc.text)
             text = f"loop {lc.text} closed ({lc.kind}, scan-match score {lc.score:.2f})"
-            self.rec.log("world/loops", rr.TextLog(text, level="INFO"))
+            self._cols.add("world/loops", rr.TextLog, text=[text], level=["INFO"])
             self._event(text)
-        self.rec.log(
-            "world/loops",
-            rr.LineStrips2D(
-                strips,
-                colors=[_LOOP_COLOR],
-                radii=0.08,
-                labels=labels,
-                show_labels=True,
-                draw_order=_Z_LOOPS,
-            ),
-        )
+        self._cols.add("world/loops", rr.LineStrips2D, strips=strips, labels=labels)
         self._loop_shown = True
 
-    def _log_covariances(self, s: LocalTreeStrategy) -> None:
-        """2-sigma x-y ellipses of each visited node's first-arrival pose.
+    def _log_covariances(
+        self, s: LocalTreeStrategy, world: dict[int, gtsam.Pose2], *, exact: bool = False
+    ) -> None:
+        """2-sigma x-y ellipses of each visited node's first-arrival pose (``world``: the
+        visited nodes' world poses, :meth:`_node_poses`).
 
-        A pose's marginal changes only when a loop factor joins the graph: a new pose with
-        one odometry factor leaves every older marginal as it was. So the (body-frame)
-        marginals are kept until the number of loop factors changes.
+        Marginals change only when loop factors join the graph, and then only from the
+        first key of the loops' span on (:func:`_first_affected_key`): the (body-frame)
+        marginals of earlier keys are kept (``exact``: all recomputed). The ellipses are
+        re-sent when one moved by more than the tolerance.
         """
         nodes = sorted(s.node_key)
         if not nodes:
             return
-        if s.graph.n_loops != self._cov_loops:
+        graph = s.graph
+        if exact:
             self._cov_body.clear()
-            self._cov_loops = s.graph.n_loops
-        centers = np.empty((len(nodes), 2))
-        covs = np.empty((len(nodes), 2, 2))
+        elif graph.n_loops != self._cov_loops:
+            first = _first_affected_key(graph.loops, self._cov_loops)
+            for key in [k for k in self._cov_body if k >= first]:
+                del self._cov_body[key]
+        self._cov_loops = graph.n_loops
+        body = np.empty((len(nodes), 2, 2))
+        xyt = np.empty((len(nodes), 3))
         for j, n in enumerate(nodes):
             key = s.node_key[n]
-            body = self._cov_body.get(key)
-            if body is None:
-                body = self._cov_body[key] = s.graph.covariance(key)[:2, :2]
-            pose = self.start.compose(s.graph.pose(key))
-            # Marginal in the pose's own frame (GTSAM's convention): rotate x-y to the world.
-            c, si = math.cos(pose.theta()), math.sin(pose.theta())
-            rot = np.array([[c, -si], [si, c]])
-            covs[j] = rot @ body @ rot.T
-            centers[j] = (pose.x(), pose.y())
-        strips = _ellipses(centers, covs, _ELLIPSE_SIGMAS).astype(np.float32)
-        if not self._changed("world/covariance", strips):
-            return
-        self.rec.log(
-            "world/covariance",
-            rr.LineStrips2D(strips, colors=[_COV_COLOR], radii=0.015, draw_order=_Z_COV),
-        )
+            cov = self._cov_body.get(key)
+            if cov is None:
+                cov = self._cov_body[key] = graph.covariance(key)[:2, :2]
+            body[j] = cov
+            pose = world[n]
+            xyt[j] = (pose.x(), pose.y(), pose.theta())
+        # Marginals are in each pose's own frame (GTSAM's convention): rotate x-y to the world.
+        c, si = np.cos(xyt[:, 2]), np.sin(xyt[:, 2])
+        rot = np.stack([np.stack([c, -si], axis=-1), np.stack([si, c], axis=-1)], axis=-2)
+        covs = rot @ body @ np.transpose(rot, (0, 2, 1))
+        strips = _ellipses(xyt[:, :2], covs, _ELLIPSE_SIGMAS).astype(np.float32)
+        old = self._cov_sent
+        if old is not None and old.shape == strips.shape:
+            if float(np.abs(strips - old).max()) <= self._tol(exact):
+                return
+        self._cols.add("world/covariance", rr.LineStrips2D, strips=strips)
+        self._cov_sent = strips
 
     # ------------------------------------------------------------- sf
     def _log_sf_step(self, s: ShortestFrontierStrategy) -> None:
@@ -614,10 +955,12 @@ class RerunObserver(Observer):
         path = "world/global_map"
         if self._global_frame is None:
             self.rec.log(path, rr.AnnotationContext(_map_classes(_EST_COLOR)), static=True)
-        self.rec.log(path, _segmentation(grid))
+        classes = _classes(grid)
+        if self._changed(path, classes):
+            self.rec.log(path, _segmentation_batches(classes))
         if frame != self._global_frame:
             corner = self.start.compose(gtsam.Pose2(frame.origin[0], frame.origin[1], 0.0))
-            self.rec.log(path, _grid_transform(corner, frame.resolution))
+            self.rec.log(path, _pose_transform(corner, frame.resolution))
             self._global_frame = frame
         mask = s.last_frontier
         if mask is None or not mask.any():
@@ -650,6 +993,27 @@ class RerunObserver(Observer):
 
 
 # ------------------------------------------------------------------ pure helpers
+def _first_affected_key(loops: list[tuple[int, int]], n_seen: int) -> int:
+    """Smallest pose key whose marginal can change once ``loops[n_seen:]`` joined the graph.
+
+    The graph is a chain of odometry factors from the prior on key 0 plus loop factors
+    ``(i, j)``. A key ``k`` that no loop spans (``i < k < j``) cuts the graph in two, and
+    factors past it tell nothing about the keys before it; so every key below the lowest
+    such cut at or under the new loops keeps its marginal. ``n_seen < 0``: key 0.
+    """
+    if n_seen < 0:
+        return 0
+    spans = [(min(i, j), max(i, j)) for i, j in loops]
+    if len(spans) <= n_seen:
+        return max((b for _, b in spans), default=0) + 1
+    lo = min(a for a, _ in spans[n_seen:])
+    while True:
+        below = [a for a, b in spans if a < lo < b]
+        if not below:
+            return lo
+        lo = min(below)
+
+
 def _poses_xy(poses: list[gtsam.Pose2]) -> np.ndarray:
     return np.array([[p.x(), p.y()] for p in poses], dtype=float).reshape(-1, 2)
 
@@ -661,17 +1025,49 @@ def _transform_xy(pose: gtsam.Pose2, xy: np.ndarray) -> np.ndarray:
     return xy @ m[:2, :2].T + m[:2, 2]
 
 
-def _same_pose(a: gtsam.Pose2, b: gtsam.Pose2) -> bool:
-    return bool(np.all(np.abs(gtsam.Pose2.Logmap(a.between(b))) < _POSE_EPS))
+def _moved(old: gtsam.Pose2, new: gtsam.Pose2, reach_m: float) -> float:
+    """Upper bound (metres) on how far a point within ``reach_m`` of a frame's origin moves
+    when the frame goes from ``old`` to ``new``: ``|dt| + |dtheta| * reach``."""
+    d = old.between(new)
+    return math.hypot(d.x(), d.y()) + abs(d.theta()) * reach_m
 
 
-def _grid_transform(corner: gtsam.Pose2, resolution: float) -> rr.Transform3D:
-    """Image pixel (col, row) -> metres: scale by the resolution, then the corner's pose."""
-    return rr.Transform3D(
-        translation=[corner.x(), corner.y(), 0.0],
-        rotation_axis_angle=rr.RotationAxisAngle(axis=[0.0, 0.0, 1.0], radians=corner.theta()),
-        scale=[resolution, resolution, 1.0],
+def _pose_transform(pose: gtsam.Pose2, resolution: float | None = None) -> list[Any]:
+    """A 2D pose as a translation and a rotation about z (a quaternion, Rerun's cheapest
+    rotation); with ``resolution``, the pixel -> metre scale of a grid image whose first
+    cell's corner is at ``pose``. Fields not given keep their last logged values."""
+    half = 0.5 * pose.theta()
+    return _transform_batches(
+        translation=np.array([[pose.x(), pose.y(), 0.0]]),
+        quaternion=np.array([[0.0, 0.0, math.sin(half), math.cos(half)]]),
+        scale=None if resolution is None else np.array([[resolution, resolution, 1.0]]),
     )
+
+
+def _segmentation_batches(classes: np.ndarray) -> list[Any]:
+    """A (rows, cols) uint8 class image as the described batches of a SegmentationImage
+    (opaque: the class colours carry the alpha), at a quarter of the archetype's cost."""
+    rows, cols = classes.shape
+    fmt = rrc.ImageFormat(width=cols, height=rows, channel_datatype="U8")
+    return [
+        rrc.BlobBatch(np.ascontiguousarray(classes, dtype=np.uint8).ravel()).described(_BUFFER),
+        rrc.ImageFormatBatch(fmt).described(_FORMAT),
+        *_MAP_STYLE,
+    ]
+
+
+def _transform_batches(
+    translation: np.ndarray, quaternion: np.ndarray, scale: np.ndarray | None = None
+) -> list[Any]:
+    """Transform3D fields ((1, 3) translation, (1, 4) xyzw quaternion, (1, 3) scale) as
+    described component batches: what ``Transform3D.from_fields`` makes, at half its cost."""
+    out = [
+        rrc.Translation3DBatch(translation).described(_TRANSLATION),
+        rrc.RotationQuatBatch(quaternion).described(_QUATERNION),
+    ]
+    if scale is not None:
+        out.append(rrc.Scale3DBatch(scale).described(_SCALE))
+    return out
 
 
 def _classes(grid: OccupancyGrid) -> np.ndarray:
@@ -679,69 +1075,59 @@ def _classes(grid: OccupancyGrid) -> np.ndarray:
     return (grid.tristate() + 1).astype(np.uint8)
 
 
-def _segmentation(grid: OccupancyGrid) -> rr.SegmentationImage:
-    """The grid as class ids, opaque (the class colours carry the transparency)."""
-    return rr.SegmentationImage(_classes(grid), opacity=1.0, draw_order=_Z_MAPS)
+def _crop_known(classes: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+    """The bounding box of the known (non-zero) cells of a class image and its first
+    (row, col); a grid with no known cell keeps one cell."""
+    rows = np.flatnonzero(classes.any(axis=1))
+    cols = np.flatnonzero(classes.any(axis=0))
+    if not len(rows):
+        return classes[:1, :1], (0, 0)
+    r0, c0 = int(rows[0]), int(cols[0])
+    return classes[r0 : rows[-1] + 1, c0 : cols[-1] + 1], (r0, c0)
 
 
-def _map_hue(map_id: int) -> tuple[int, int, int]:
-    r, g, b = colorsys.hsv_to_rgb((map_id * 0.618034) % 1.0, 0.85, 0.75)
+def _map_hue(hue: int) -> tuple[int, int, int]:
+    r, g, b = colorsys.hsv_to_rgb((hue * 0.618034) % 1.0, 0.85, 0.75)
     return (int(255 * r), int(255 * g), int(255 * b))
 
 
-def _map_classes(rgb: tuple[int, int, int]) -> list[rr.AnnotationInfo]:
+def _map_classes(rgb: tuple[int, int, int], free_alpha: int = 55) -> list[rr.AnnotationInfo]:
     """Unknown transparent, free a light wash of ``rgb``, occupied ``rgb``."""
     return [
         rr.AnnotationInfo(0, "unknown", (0, 0, 0, 0)),
-        rr.AnnotationInfo(1, "free", (*rgb, 55)),
+        rr.AnnotationInfo(1, "free", (*rgb, free_alpha)),
         rr.AnnotationInfo(2, "occupied", (*rgb, 230)),
     ]
 
 
+@functools.cache
+def _hue_context(hue: int) -> rr.AnnotationContext:
+    """The classes of a local map in hue ``hue`` (built once: ~0.3 ms, a log ~0.1 ms)."""
+    return rr.AnnotationContext(_map_classes(_map_hue(hue), free_alpha=_MEMBER_FREE_ALPHA))
+
+
 def _palette(n: int) -> np.ndarray:
-    """(n, 3) uint8 distinct colours (golden-ratio hues, warm-biased for frontiers)."""
-    out = np.empty((n, 3), dtype=np.uint8)
+    """(n,) packed uint32 distinct colours (golden-ratio hues, warm-biased for frontiers)."""
+    out = np.empty(n, dtype=np.uint32)
     for i in range(n):
         r, g, b = colorsys.hsv_to_rgb((0.95 + i * 0.618034) % 1.0, 0.9, 0.95)
-        out[i] = (int(255 * r), int(255 * g), int(255 * b))
+        out[i] = _pack((int(255 * r), int(255 * g), int(255 * b)))
     return out
 
 
-def _corners(frame: GridFrame) -> np.ndarray:
-    xmin, ymin, xmax, ymax = frame.extent
-    return np.array([[xmin, ymin], [xmax, ymin], [xmin, ymax], [xmax, ymax]], dtype=float)
-
-
-def _cover(members: dict[int, gtsam.Pose2], frames: dict[int, GridFrame], res: float) -> GridFrame:
-    """The cell-aligned frame (in the render frame) that covers every member grid."""
-    pts = np.concatenate([_transform_xy(members[k], _corners(frames[k])) for k in members])
-    x0 = math.floor(pts[:, 0].min() / res) * res
-    y0 = math.floor(pts[:, 1].min() / res) * res
-    cols = max(1, math.ceil((pts[:, 0].max() - x0) / res - 1e-9))
-    rows = max(1, math.ceil((pts[:, 1].max() - y0) / res - 1e-9))
-    return GridFrame(res, (x0, y0), (rows, cols))
-
-
-def _needs_render(
-    old: dict[int, gtsam.Pose2], new: dict[int, gtsam.Pose2], atlas: Any, res: float
-) -> bool:
-    """Members changed, or one moved by more than :data:`RERENDER_CELLS` cells."""
-    if set(old) != set(new):
-        return True
-    tol = RERENDER_CELLS * res
-    for k, p in new.items():
-        d = old[k].between(p)
-        xmin, ymin, xmax, ymax = atlas.grids[k].frame.extent
-        reach = math.hypot(max(-xmin, xmax), max(-ymin, ymax))
-        if math.hypot(d.x(), d.y()) + abs(d.theta()) * reach > tol:
-            return True
-    return False
-
-
 def _ellipses(centers: np.ndarray, covs: np.ndarray, n_sigma: float) -> np.ndarray:
-    """(n, P, 2) closed polygons of the ``n_sigma`` ellipses of (n, 2, 2) covariances."""
+    """(n, P, 2) closed polygons of the ``n_sigma`` ellipses of (n, 2, 2) covariances.
+
+    Closed form for symmetric 2x2 matrices ``[[a, b], [b, c]]``: eigenvalues
+    ``(a + c) / 2 +- sqrt(((a - c) / 2)^2 + b^2)``, major axis at ``atan2(2b, a - c) / 2``.
+    """
     t = np.linspace(0.0, 2.0 * math.pi, _ELLIPSE_POINTS)
-    circle = np.stack([np.cos(t), np.sin(t)])  # (2, P)
-    vals, vecs = np.linalg.eigh(0.5 * (covs + np.transpose(covs, (0, 2, 1))))
-    axes = vecs * (n_sigma * np.sqrt(np.maximum(vals, 0.0)))[:, None, :]  # (n, 2, 2)
-    return centers[:, None, :] + np.transpose(axes @ circle, (0, 2, 1))
+    a, b, c = covs[:, 0, 0], 0.5 * (covs[:, 0, 1] + covs[:, 1, 0]), covs[:, 1, 1]
+    mean, half = 0.5 * (a + c), np.hypot(0.5 * (a - c), b)
+    major = n_sigma * np.sqrt(np.maximum(mean + half, 0.0))[:, None]
+    minor = n_sigma * np.sqrt(np.maximum(mean - half, 0.0))[:, None]
+    phi = (0.5 * np.arctan2(2.0 * b, a - c))[:, None]
+    u, v = major * np.cos(t), minor * np.sin(t)  # (n, P) in the axes' frame
+    x = centers[:, :1] + u * np.cos(phi) - v * np.sin(phi)
+    y = centers[:, 1:] + u * np.sin(phi) + v * np.cos(phi)
+    return np.stack([x, y], axis=-1)
