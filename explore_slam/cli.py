@@ -133,6 +133,9 @@ def run(
     if save is not None and save.suffix != ".rrd":
         raise ConfigError(f"--save expects a FILE.rrd path, got '{save}'")
     w = load_world(cfg.world)
+    from explore_slam.bench import warm_up
+
+    warm_up()  # load the compiled kernels now, not inside the first decision step
     observers: list[Any] = []
     rec_observer = _rerun_observer(cfg, w, save, spawn, connect, serve)
     if rec_observer is not None:
