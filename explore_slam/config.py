@@ -127,10 +127,14 @@ class SlamConfig(_Section):
     """Prior on the start pose: standard deviation in x and y, metres."""
     prior_sigma_theta_rad: float = Field(0.001, gt=0.0)
     """Prior on the start pose: standard deviation of the heading, radians."""
-    odom_sigma_xy_per_m: float = Field(0.03, gt=0.0)
-    """Odometry factor: x/y standard deviation per metre driven (floored, below)."""
-    odom_sigma_theta_per_m: float = Field(0.015, gt=0.0)
-    """Odometry factor: heading standard deviation per metre driven, radians (floor 0.01)."""
+    odom_sigma_xy_per_m: float = Field(0.015, gt=0.0)
+    """Odometry factor: x/y standard deviation per metre driven (floored, below). About the
+    default motion model's ``sqrt(alpha3 * step_m * d)`` over 1 m legs (0.016 m); looser
+    factors let every loop factor's heading error bend the graph (measured)."""
+    odom_sigma_theta_per_m: float = Field(0.005, gt=0.0)
+    """Odometry factor: heading standard deviation per metre driven, radians (floored, below);
+    the default motion model gives ``sqrt(alpha2 * step_m * d)``, 0.0035 rad over 1 m, plus
+    the turns' share that the floor stands for."""
     odom_sigma_xy_floor_m: float = Field(0.01, gt=0.0)
     """Odometry factor: smallest x/y standard deviation, metres (a turn in place still has one)."""
     odom_sigma_theta_floor_rad: float = Field(0.01, gt=0.0)
@@ -155,6 +159,10 @@ class SlamConfig(_Section):
     match_ambiguity_ratio: float = Field(0.9, gt=0.0, le=1.0)
     """A scan match is ambiguous (no factor) when a distinct pose (endpoints >= 3 field sigmas
     away on average) scores at least this fraction of the best score (dimensionless)."""
+    match_gate_chi2: float = Field(11.34, gt=0.0)
+    """A scan match whose offset from the graph's predicted relative pose has a squared
+    Mahalanobis distance above this (under the prediction's plus the match's covariance, 3
+    degrees of freedom; 11.34 is the 99% chi-square quantile) adds no factor (dimensionless)."""
     register_legs: bool = True
     """Match each new node's scan against its parent's map: a second measurement of Edge+."""
     chance_loops: bool = True

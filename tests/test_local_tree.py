@@ -220,3 +220,34 @@ def test_visible_fraction_known_answers() -> None:
     # A cell right beside the wall (a frontier cell touching it) is still seen.
     assert _visible_fraction(occ, eye, np.array([[10, 13]]), 20.0) == 1.0
     assert _visible_fraction(occ, eye, np.zeros((0, 2), dtype=int), 20.0) == 0.0
+
+
+def test_match_gate_rejects_matches_inconsistent_with_the_graph() -> None:
+    """Chi-square gate: offset from the predicted relative pose, under prior + match cov."""
+    import gtsam
+
+    from explore_slam.slam.scan_match import MatchResult
+
+    cfg = parse_config({"world": "tiny", "grid": {"resolution_m": 0.05}})
+    strat = LocalTreeStrategy(cfg)
+    strat.graph.add_prior(0, gtsam.Pose2())
+    strat.graph.add_odometry(0, 1, gtsam.Pose2(2.0, 0.0, 0.0), 2.0)
+    strat.graph.optimize()
+    strat.node_key[7] = 0
+    predicted = gtsam.Pose2(2.0, 0.0, 0.0)
+    prior_cov = np.diag([0.1**2, 0.1**2, 0.05**2])
+
+    def gate(offset: tuple[float, float, float], match_sigma: float = 1e-4) -> bool:
+        measured = predicted.compose(gtsam.Pose2(*offset))
+        cov = np.eye(3) * match_sigma**2
+        found = MatchResult(measured, 0.9, cov, 100, True)
+        return strat._consistent(prior_cov, measured, found, 7, 1)
+
+    assert gate((0.0, 0.0, 0.0))
+    assert gate((0.1, 0.0, 0.0))  # one sigma: d2 = 1
+    assert gate((0.0, 0.3, 0.0))  # three sigmas in y alone: d2 = 9 < 11.34
+    assert not gate((0.0, 0.0, 0.2))  # four sigmas in heading: d2 = 16
+    assert not gate((0.25, 0.25, 0.0))  # 2.5 sigmas in x and in y: d2 = 12.5
+    assert not gate((2.0, 1.5, 0.0))  # an alias two metres away
+    # A match that is itself uncertain widens the gate: S = prior + match covariance.
+    assert gate((0.2, 0.2, 0.1), match_sigma=0.1)

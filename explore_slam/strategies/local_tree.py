@@ -45,7 +45,7 @@ from explore_slam.grid import GridFrame, OccupancyGrid
 from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
 from explore_slam.slam.pose_graph import PoseGraph
-from explore_slam.slam.scan_match import match_scan, window_from_covariance
+from explore_slam.slam.scan_match import MatchResult, match_scan, window_from_covariance
 from explore_slam.strategies.base import (
     DONE,
     DOWN,
@@ -288,9 +288,19 @@ class LocalTreeStrategy(Strategy):
             n_dropped_small_cells=n_small_cells,
         )
 
-    def _visited_places(self, maps: set[int]) -> np.ndarray:
-        """(k, 2) estimate-frame positions of the visited members of ``maps``."""
-        places = [self.node_position(k) for mid in maps for k in self.atlas.maps[mid].poses]
+    def _nearby_members(self, node: int, maps: set[int]) -> list[int]:
+        """Visited members of ``maps`` whose grids reach within two sensor ranges of ``node``.
+
+        Found through the map DB's position arrays, so the work does not grow with the map
+        even when ``maps`` holds one large merged map.
+        """
+        reach = 2.0 * self.cfg.sensor.max_range_m
+        near = self.atlas.nodes_near(self.node_estimate(node), reach)
+        return [k for k in near if self.atlas.node_map[k] in maps]
+
+    def _visited_places(self, node: int, maps: set[int]) -> np.ndarray:
+        """(k, 2) estimate-frame positions of the visited members of ``maps`` near ``node``."""
+        places = [self.node_position(k) for k in self._nearby_members(node, maps)]
         return np.array(places, dtype=float).reshape(-1, 2)
 
     def _taken_mask(self, node: int, maps: set[int], frame: GridFrame) -> np.ndarray:
@@ -302,18 +312,17 @@ class LocalTreeStrategy(Strategy):
         """
         mask = np.zeros(frame.shape, dtype=np.uint8)
         to_grid = self._grid_frame(node).inverse()
-        for mid in maps:
-            for k in self.atlas.maps[mid].poses:
-                t = to_grid.compose(self.node_estimate(k)).matrix()
-                for c in self.tree.nodes[k].children:
-                    child = self.tree.nodes[c]
-                    if child.frontier_xy is None or child.state is NodeState.VISITED:
-                        continue
-                    if child.state is NodeState.RETIRED and child.retired_reason in _UNREACHABLE:
-                        continue
-                    rc = frame.xy_to_cell(child.frontier_xy @ t[:2, :2].T + t[:2, 2])
-                    rc = rc[frame.contains(rc)]
-                    mask[rc[:, 0], rc[:, 1]] = 1
+        for k in self._nearby_members(node, maps):
+            t = to_grid.compose(self.node_estimate(k)).matrix()
+            for c in self.tree.nodes[k].children:
+                child = self.tree.nodes[c]
+                if child.frontier_xy is None or child.state is NodeState.VISITED:
+                    continue
+                if child.state is NodeState.RETIRED and child.retired_reason in _UNREACHABLE:
+                    continue
+                rc = frame.xy_to_cell(child.frontier_xy @ t[:2, :2].T + t[:2, 2])
+                rc = rc[frame.contains(rc)]
+                mask[rc[:, 0], rc[:, 1]] = 1
         r = max(1, math.ceil(_OVERLAP_M / frame.resolution - 1e-9))
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         return cv2.dilate(mask, kernel).view(bool)
@@ -405,7 +414,7 @@ class LocalTreeStrategy(Strategy):
         goal, in line of sight through cells not known occupied (DFS goes to the nearer one
         first; what it does not reveal, the node finds again at its revisit).
         """
-        places = self._visited_places(maps)
+        places = self._visited_places(node, maps)
         est_grid = self._grid_frame(node)
         occupied = window.occupied_mask()
         reach = _SEEN_RANGE * self.cfg.sensor.max_range_m / window.resolution
@@ -517,14 +526,35 @@ class LocalTreeStrategy(Strategy):
         wxy, wth = window_from_covariance(cov, self.cfg.slam)
         found = match_scan(pts, grid, self.graph.pose(key), wxy, wth, self.cfg.slam)
         measured = ref.between(found.pose)
-        if self.cfg.slam.corrupt_loop_fraction > 0 and found.ok:
+        ok = found.ok and self._consistent(cov, measured, found, node, key)
+        if self.cfg.slam.corrupt_loop_fraction > 0 and ok:
             if self.rng.random() < self.cfg.slam.corrupt_loop_fraction:
                 # Testing only: a wrong but confident-looking measurement.
                 off = gtsam.Pose2(
                     float(self.rng.uniform(-2, 2)), float(self.rng.uniform(-2, 2)), 0.3
                 )
                 measured = measured.compose(off)
-        return LoopMeasurement(measured, found.tangent_covariance(), found.score, found.ok)
+        return LoopMeasurement(measured, found.tangent_covariance(), found.score, ok)
+
+    def _consistent(
+        self, prior_cov: np.ndarray, measured: gtsam.Pose2, found: MatchResult, node: int, key: int
+    ) -> bool:
+        """Chi-square gate of a match against the pose graph's prediction.
+
+        Innovation ``xi = Logmap(predicted^-1 * measured)`` (x, y in the frame of the arrival,
+        then heading; metres, radians), with ``predicted = graph.between(node, key)``; its
+        covariance is the prediction's (``prior_cov``, :meth:`PoseGraph.between_covariance`)
+        plus the match's. A match farther than ``slam.match_gate_chi2`` (squared Mahalanobis
+        distance) is an alias of the repeated structure, not a measurement of this pose.
+        """
+        predicted = self.graph.between(self.node_key[node], key)
+        xi = np.asarray(gtsam.Pose2.Logmap(predicted.between(measured)), dtype=float)
+        s = np.asarray(prior_cov, dtype=float) + found.tangent_covariance()
+        try:
+            d2 = float(xi @ np.linalg.solve(s, xi))
+        except np.linalg.LinAlgError:
+            return False
+        return bool(np.isfinite(d2) and d2 <= self.cfg.slam.match_gate_chi2)
 
     def _close(
         self,
