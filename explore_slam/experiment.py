@@ -35,7 +35,7 @@ from explore_slam.sim.simulation import Simulation
 from explore_slam.strategies.base import Strategy
 from explore_slam.strategies.local_tree import LocalTreeStrategy
 from explore_slam.strategies.shortest_frontier import ShortestFrontierStrategy
-from explore_slam.world import World, load_world
+from explore_slam.world import World, load_world, map_server_meta
 
 #: Files of a run folder; ``result.json`` is written last and marks a finished run.
 RUN_FILES = ("config.yaml", "steps.csv", "map.yaml", "map.pgm", "result.json")
@@ -268,15 +268,7 @@ def write_run_folder(res: RunResult, out: str | Path, overwrite: bool = False) -
     _atomic_write(out / "config.yaml", res.config.to_yaml().encode())
     _atomic_write(out / "steps.csv", steps_csv_text(res.steps).encode())
     _atomic_write(out / "map.pgm", map_pgm_bytes(res.map_tristate))
-    meta = {
-        "image": "map.pgm",
-        "resolution": float(world.resolution),
-        "origin": [float(world.origin[0]), float(world.origin[1]), 0.0],
-        "negate": 0,
-        "occupied_thresh": 0.65,
-        "free_thresh": 0.196,
-        "mode": "trinary",
-    }
+    meta = map_server_meta("map.pgm", world.resolution, world.origin)
     _atomic_write(out / "map.yaml", yaml.safe_dump(meta, sort_keys=False).encode())
     _atomic_write(out / "result.json", (json.dumps(res.result, indent=2) + "\n").encode())
     return out

@@ -306,6 +306,19 @@ def _parse_starts(value: Any, path: Path) -> list[tuple[float, float, float]]:
     return out
 
 
+def map_server_meta(image: str, resolution: float, origin: tuple[float, float]) -> dict[str, Any]:
+    """The map_server YAML keys of a trinary image (0 occupied, 254 free, 205 unknown)."""
+    return {
+        "image": image,
+        "resolution": float(resolution),
+        "origin": [float(origin[0]), float(origin[1]), 0.0],
+        "negate": 0,
+        "occupied_thresh": 0.65,
+        "free_thresh": 0.196,
+        "mode": "trinary",
+    }
+
+
 def save_world(world: World, yaml_path: str | Path, description: str | None = None) -> Path:
     """Write ``world`` as a map_server YAML + PGM pair (0 occupied, 254 free), starts included."""
     yaml_path = Path(yaml_path)
@@ -314,15 +327,7 @@ def save_world(world: World, yaml_path: str | Path, description: str | None = No
     img = np.where(np.flipud(world.occupied), 0, 254).astype(np.uint8)
     if not cv2.imwrite(str(pgm), img):
         raise WorldError(f"cannot write {pgm}")
-    meta: dict[str, Any] = {
-        "image": pgm.name,
-        "resolution": float(world.resolution),
-        "origin": [float(world.origin[0]), float(world.origin[1]), 0.0],
-        "negate": 0,
-        "occupied_thresh": 0.65,
-        "free_thresh": 0.196,
-        "mode": "trinary",
-    }
+    meta = map_server_meta(pgm.name, world.resolution, world.origin)
     if description:
         meta["description"] = description
     if world.starts:
