@@ -165,7 +165,18 @@ def resolve_world_path(world: str | Path) -> Path:
 
 
 def load_world(world: str | Path) -> World:
-    """Load and validate a world by shipped name or YAML path."""
+    """Load and validate a world by shipped name, YAML path or procedural spec.
+
+    A procedural spec names a generator of :mod:`explore_slam.worldgen` and its parameters,
+    e.g. ``rooms:seed=3:w=20:h=15`` or ``campus:x16`` (so a sweep's run folder over
+    procedural worlds can be replayed with ``explore-slam run --config``).
+    """
+    if isinstance(world, str) and ":" in world:
+        p = Path(world)
+        if p.suffix.lower() not in (".yaml", ".yml") and not p.exists():
+            from explore_slam.worldgen import procedural_world
+
+            return procedural_world(world)
     path = resolve_world_path(world)
     try:
         text = path.read_text()

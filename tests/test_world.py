@@ -583,3 +583,15 @@ def test_save_world_without_starts(tmp_path: Path) -> None:
     np.testing.assert_array_equal(back.occupied, occ)
     assert back.starts == [] and "starts" not in yaml.safe_load(p.read_text())
     assert math.isclose(back.resolution, 0.2)
+
+
+def test_load_world_takes_a_procedural_spec() -> None:
+    from explore_slam.worldgen import generate, procedural_world
+
+    w = load_world("rooms:seed=3:w=20:h=15")
+    ref = generate("rooms", 3, 20.0, 15.0)
+    np.testing.assert_array_equal(w.occupied, ref.occupied)
+    assert w.starts == ref.starts
+    assert load_world("campus:x4").occupied.shape == procedural_world("campus:x4").occupied.shape
+    with pytest.raises(WorldError, match="unknown procedural world"):
+        load_world("nosuch:seed=1")
