@@ -12,7 +12,6 @@ import csv
 import io
 import json
 import math
-import os
 import platform
 import time
 from collections.abc import Callable
@@ -29,6 +28,7 @@ import yaml
 from explore_slam.config import RunConfig
 from explore_slam.errors import RunFolderError
 from explore_slam.explorer import Explorer, Observer, Outcome, Step
+from explore_slam.files import atomic_write
 from explore_slam.grid import FREE, OCCUPIED, UNKNOWN
 from explore_slam.metrics import SeenMap, ate_rmse, map_accuracy, time_stats
 from explore_slam.sim.simulation import Simulation
@@ -218,13 +218,6 @@ def run(
 
 
 # ------------------------------------------------------------------ run folders
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def map_pgm_bytes(tristate: np.ndarray) -> bytes:
@@ -265,10 +258,10 @@ def write_run_folder(res: RunResult, out: str | Path, overwrite: bool = False) -
     if stale.exists():
         stale.unlink()
     world = res.world
-    _atomic_write(out / "config.yaml", res.config.to_yaml().encode())
-    _atomic_write(out / "steps.csv", steps_csv_text(res.steps).encode())
-    _atomic_write(out / "map.pgm", map_pgm_bytes(res.map_tristate))
+    atomic_write(out / "config.yaml", res.config.to_yaml().encode())
+    atomic_write(out / "steps.csv", steps_csv_text(res.steps).encode())
+    atomic_write(out / "map.pgm", map_pgm_bytes(res.map_tristate))
     meta = map_server_meta("map.pgm", world.resolution, world.origin)
-    _atomic_write(out / "map.yaml", yaml.safe_dump(meta, sort_keys=False).encode())
-    _atomic_write(out / "result.json", (json.dumps(res.result, indent=2) + "\n").encode())
+    atomic_write(out / "map.yaml", yaml.safe_dump(meta, sort_keys=False).encode())
+    atomic_write(out / "result.json", (json.dumps(res.result, indent=2) + "\n").encode())
     return out

@@ -48,6 +48,7 @@ from typing import Any, Literal
 import yaml
 
 from explore_slam.errors import ConfigError, RunFolderError, WorldError
+from explore_slam.files import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -368,16 +369,6 @@ def folder_row(task_row: dict[str, Any], folder: str | Path) -> dict[str, Any] |
     return None
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def execute_run(task: RunTask) -> dict[str, Any]:
     """Run one task into its folder and return its row; the function every engine executes.
 
@@ -408,7 +399,7 @@ def execute_run(task: RunTask) -> dict[str, Any]:
         # The run may have written part of its folder: keep only the error record.
         if (folder / "result.json").exists():
             (folder / "result.json").unlink()
-        _atomic_write(folder / "error.txt", text)
+        atomic_write(folder / "error.txt", text)
         return _error_row(row, _error_message(text))
     return _result_row(row, res.result)
 
@@ -484,7 +475,7 @@ def _write_spec(out: Path, identity: dict[str, Any], tasks: list[RunTask]) -> No
         "n_runs": len(tasks),
         "folders": {t.rel: t.key_row() for t in tasks},
     }
-    _atomic_write(out / "sweep.yaml", yaml.safe_dump(doc, sort_keys=False))
+    atomic_write(out / "sweep.yaml", yaml.safe_dump(doc, sort_keys=False))
 
 
 # ------------------------------------------------------------------ results
@@ -725,8 +716,8 @@ def write_tables(
 ) -> tuple[Path, Path]:
     """Write ``results.csv`` and ``summary.md`` atomically; returns their paths."""
     csv_path, md_path = out / "results.csv", out / "summary.md"
-    _atomic_write(csv_path, results_csv_text(rows))
-    _atomic_write(md_path, summary_markdown(rows, tasks, footer))
+    atomic_write(csv_path, results_csv_text(rows))
+    atomic_write(md_path, summary_markdown(rows, tasks, footer))
     return csv_path, md_path
 
 
@@ -1071,7 +1062,7 @@ class _Clock:
             "n_run": n_run,
             "interrupted": interrupted,
         }
-        _atomic_write(self.path, json.dumps({"calls": [*self.calls, entry]}, indent=1) + "\n")
+        atomic_write(self.path, json.dumps({"calls": [*self.calls, entry]}, indent=1) + "\n")
 
 
 def _run_pool(
@@ -1120,7 +1111,7 @@ def _run_pool(
                     row = _result_row(t.key_row(), done)
                 else:
                     text = f"worker failed: {type(exc).__name__}: {exc}"
-                    _atomic_write(Path(t.folder) / "error.txt", text + "\n")
+                    atomic_write(Path(t.folder) / "error.txt", text + "\n")
                     row = _error_row(t.key_row(), text)
             n_done += 1
             on_row(t, row)
