@@ -155,19 +155,73 @@ BAD_CONFIGS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 
 
-#: Settings a sweep takes from its own options (--planners, --seeds, --noise): it replaces
-#: them in --set, so those cases are covered by the sweep's options below instead.
+#: Settings a sweep takes from its own options (--planners, --seeds, --noise): a --set of
+#: them is refused as a conflict whatever its value (OWN_SETS below), so these cases are
+#: covered by the sweep's own options and OWN_SETS instead.
 SWEEP_OWN = ("negative-seed-set", "unknown-planner-set", "unknown-noise-set")
+
+#: Per verb: the command up to --set, and each top-level key the verb sets itself with a
+#: valid value (so only the conflict can refuse it) and the option the message must name
+#: (or what the verb always uses). Without the check a sweep or soak here would run, and a
+#: bench would run the x1 scaling case.
+OWN_SETS: dict[str, tuple[tuple[str, ...], dict[str, tuple[str, str]]]] = {
+    "sweep": (
+        ("sweep", "--world", "tiny", *SWEEP_TAIL, "--out"),
+        {
+            "world": ("corridor", "--world"),
+            "start": ("2", "--starts"),
+            "start_pose": ("[1.5,1.5,0]", "--starts"),
+            "planner": ("sf", "--planners"),
+            "seed": ("1", "--seeds"),
+            "noise": ("off", "--noise"),
+        },
+    ),
+    "soak": (
+        SOAK,
+        {
+            "world": ("tiny", "--worlds"),
+            "start": ("2", "first start"),
+            "start_pose": ("[1.5,1.5,0]", "first start"),
+            "planner": ("sf", "--planners"),
+            "seed": ("1", "--seed0"),
+            "noise": ("off", "--noise"),
+        },
+    ),
+    "bench": (
+        ("bench", "--sizes", "1", "--planners", "sf"),
+        {
+            "world": ("tiny", "--sizes"),
+            "start": ("2", "start 1"),
+            "start_pose": ("[1.5,1.5,0]", "start 1"),
+            "planner": ("sf", "--planners"),
+            "seed": ("1", "--seed"),
+            "noise": ("off", "noise default"),
+        },
+    ),
+}
+#: The OWN_SETS cases CI runs: the issue's example, a key under another option's name, a
+#: key no option sets, and one per verb; the rest only with --run-slow.
+OWN_SETS_CI = frozenset(
+    ["sweep-own-planner", "sweep-own-start_pose", "soak-own-seed", "bench-own-noise"]
+)
 #: Cases that repeat a path another CI case already takes (each costs a second of imports):
 #: run only with --run-slow. Every bad world still goes through `run` and every bad config
 #: through `config dump` and `run` in CI.
-SLOW_IDS = frozenset(
-    [f"show-{k}" for k in BAD_WORLDS if k != "not-an-image"]
-    + [f"sweep-{k}" for k in BAD_WORLDS if k != "missing-file"]
-    + [f"run-{k}" for k in ("truncated-yaml", "image-not-found", "start-off-map")]
-    + [f"sweep-{k}" for k in BAD_CONFIGS if k not in ("unknown-key", "missing-config", *SWEEP_OWN)]
-    + ["run-start-pose-no-room", "show-png-no-folder"]
-    + [f"bench-{k}" for k in ("bad-sizes", "unknown-planner", "repeats-1", "unknown-key")]
+SLOW_IDS = (
+    frozenset(
+        [f"show-{k}" for k in BAD_WORLDS if k != "not-an-image"]
+        + [f"sweep-{k}" for k in BAD_WORLDS if k != "missing-file"]
+        + [f"run-{k}" for k in ("truncated-yaml", "image-not-found", "start-off-map")]
+        + [
+            f"sweep-{k}"
+            for k in BAD_CONFIGS
+            if k not in ("unknown-key", "missing-config", *SWEEP_OWN)
+        ]
+        + ["run-start-pose-no-room", "show-png-no-folder"]
+        + [f"bench-{k}" for k in ("bad-sizes", "unknown-planner", "repeats-1", "unknown-key")]
+        + [f"{v}-own-{k}" for v, (_, keys) in OWN_SETS.items() for k in keys]
+    )
+    - OWN_SETS_CI
 )
 
 
@@ -184,6 +238,12 @@ def _cases() -> list[Case]:
         if key not in SWEEP_OWN:
             sweep = ("sweep", "--world", "tiny", "--out", f"{{d}}/sweep-{key}", *SWEEP_TAIL, *opts)
             cases.append(Case(f"sweep-{key}", sweep, expect))
+    for verb, (head, keys) in OWN_SETS.items():
+        for key, (value, by) in keys.items():
+            tail = (f"{{d}}/sw-own-{key}",) if verb == "sweep" else ()
+            item = f"{key}={value}"
+            args = (*head, *tail, "--set", item)
+            cases.append(Case(f"{verb}-own-{key}", args, (f"--set {item} conflicts", by)))
     tiny = (*RUN, "--world", "tiny")
     sweep_tiny = ("sweep", "--world", "tiny", *SWEEP_TAIL, "--out")
     cases += [
@@ -248,6 +308,7 @@ def _cases() -> list[Case]:
 
 CASES = _cases()
 assert SLOW_IDS <= {c.id for c in CASES}, SLOW_IDS - {c.id for c in CASES}
+assert OWN_SETS_CI <= {c.id for c in CASES}, OWN_SETS_CI - {c.id for c in CASES}
 TEST_NAME = "test_bad_input_exits_2_with_one_line"
 
 

@@ -102,3 +102,74 @@ def test_another_seed_changes_the_run(planner: str, in_process: Any, tmp_path: P
     base = in_process[planner][0]["result"]
     assert other["result"]["odometry_ate_rmse_m"] != base["odometry_ate_rmse_m"]
     assert other["result"]["seed"] == SEED + 1
+
+
+# ------------------------------------------------------- sweeps: jobs=1 vs jobs=2
+#: Every start of tiny, both planners, seed SEED, noise default: 6 runs, so each of the two
+#: workers of the jobs=2 sweep does several (state a worker kept from one run to the next,
+#: e.g. a reused random generator, shows up as a run that differs from the jobs=1 sweep's).
+SWEEP_STARTS = (1, 2, 3)
+
+
+def _sweep(out: Path, jobs: int) -> Path:
+    from explore_slam.sweep import SweepSpec, sweep
+
+    spec = SweepSpec(
+        worlds=[WORLD],
+        starts=list(SWEEP_STARTS),
+        planners=list(PLANNERS),
+        seeds=[SEED],
+        out=out,
+        jobs=jobs,
+    )
+    res = sweep(spec)
+    assert res.ok and res.n_run == len(SWEEP_STARTS) * len(PLANNERS), res.rows
+    return out
+
+
+def _is_timing(column: str) -> bool:
+    """A results.csv column that is a wall-clock measurement (``decision_time_s.max`` ...)."""
+    return column.split(".", 1)[0] in TIMING_KEYS
+
+
+@pytest.fixture(scope="module")
+def job_sweeps(tmp_path_factory: pytest.TempPathFactory) -> dict[int, Path]:
+    tmp = tmp_path_factory.mktemp("job_sweeps")
+    return {jobs: _sweep(tmp / f"jobs{jobs}", jobs) for jobs in (1, 2)}
+
+
+def test_sweep_runs_do_not_depend_on_jobs(job_sweeps: dict[int, Path], in_process: Any) -> None:
+    expected = {f"runs/{WORLD}/{p}/start{s}/seed{SEED}" for s in SWEEP_STARTS for p in PLANNERS}
+    prints = {}
+    for jobs, out in job_sweeps.items():
+        folders = {str(p.parent.relative_to(out)) for p in out.glob("runs/*/*/*/*/result.json")}
+        assert folders == expected, f"jobs={jobs}"
+        prints[jobs] = {rel: fingerprint(out / rel) for rel in sorted(expected)}
+    for rel in sorted(expected):
+        assert_same(prints[1][rel], prints[2][rel], f"{rel}, sweeps with jobs=1 and jobs=2")
+    # The runs really differ (noise on, distinct starts), and a sweep's run is the plain run.
+    results = [prints[1][rel]["result"] for rel in sorted(expected)]
+    assert all(r["noise"] == "default" and r["odometry_ate_rmse_m"] > 0 for r in results)
+    assert len({r["odometry_ate_rmse_m"] for r in results}) == len(results)
+    for p in PLANNERS:
+        rel = f"runs/{WORLD}/{p}/start{START}/seed{SEED}"
+        assert_same(prints[2][rel], in_process[p][0], f"{rel}, a sweep and a plain run")
+
+
+def test_sweep_tables_do_not_depend_on_jobs(job_sweeps: dict[int, Path]) -> None:
+    from explore_slam.sweep import load_results
+
+    tables = {jobs: load_results(out) for jobs, out in job_sweeps.items()}
+    assert len(tables[1]) == len(tables[2]) == len(SWEEP_STARTS) * len(PLANNERS)
+    for row1, row2 in zip(tables[1], tables[2], strict=True):
+        assert row1.keys() == row2.keys()
+        assert any(_is_timing(k) for k in row1) and "coverage" in row1
+        differing = sorted(k for k in row1 if not _is_timing(k) and row1[k] != row2[k])
+        assert not differing, f"{row1['folder']}: results.csv differs in {differing}"
+    # summary.md too, but for its lines of times (decision and wall-clock).
+    summaries = [
+        [ln for ln in (out / "summary.md").read_text().splitlines() if "time" not in ln.lower()]
+        for out in job_sweeps.values()
+    ]
+    assert summaries[0] == summaries[1]
+    assert any(ln.startswith("| Coverage |") for ln in summaries[0])
