@@ -127,14 +127,12 @@ class SlamConfig(_Section):
     """Prior on the start pose: standard deviation in x and y, metres."""
     prior_sigma_theta_rad: float = Field(0.001, gt=0.0)
     """Prior on the start pose: standard deviation of the heading, radians."""
-    odom_sigma_xy_per_m: float = Field(0.015, gt=0.0)
-    """Odometry factor: x/y standard deviation per metre driven (floored, below). About the
-    default motion model's ``sqrt(alpha3 * step_m * d)`` over 1 m legs (0.016 m); looser
-    factors let every loop factor's heading error bend the graph (measured)."""
-    odom_sigma_theta_per_m: float = Field(0.005, gt=0.0)
-    """Odometry factor: heading standard deviation per metre driven, radians (floored, below);
-    the default motion model gives ``sqrt(alpha2 * step_m * d)``, 0.0035 rad over 1 m, plus
-    the turns' share that the floor stands for."""
+    odom_sigma_xy_per_m: float = Field(0.005, gt=0.0)
+    """Wheel-odometry factor: x/y standard deviation per metre driven that the motion model
+    (``motion`` alphas, propagated along the leg) does not account for (floored, below)."""
+    odom_sigma_theta_per_m: float = Field(0.001, gt=0.0)
+    """Wheel-odometry factor: heading standard deviation per metre driven beyond the motion
+    model's, radians (floored, below)."""
     odom_sigma_xy_floor_m: float = Field(0.01, gt=0.0)
     """Odometry factor: smallest x/y standard deviation, metres (a turn in place still has one)."""
     odom_sigma_theta_floor_rad: float = Field(0.01, gt=0.0)
@@ -169,6 +167,27 @@ class SlamConfig(_Section):
     """Look for loop closures by chance at nodes the estimate says the robot is near."""
     chance_gate_m: float = Field(3.0, gt=0.0)
     """Gate for chance revisits: estimated distance to a visited node's pose, metres."""
+    icp: bool = True
+    """Refine every scan match, and register each arrival with its nearby nodes, by
+    point-to-line ICP between the raw scans (``slam/icp.py``)."""
+    neighbour_matches: int = Field(3, ge=0)
+    """At each arrival, register the scan by ICP with up to this many of the nearest visited
+    nodes (besides those already matched) within ``neighbour_range_m``; 0 turns it off."""
+    neighbour_range_m: float = Field(4.0, gt=0.0)
+    """Largest estimated distance to a node registered with an arrival by ICP, metres."""
+    icp_max_distance_m: float = Field(0.3, gt=0.0)
+    """ICP's pairing distance in its first iteration (the guess's expected error), metres."""
+    icp_min_inliers: float = Field(0.2, ge=0.0, le=1.0)
+    """An ICP registration needs at least this fraction of the scan's points paired."""
+    icp_max_rmse_m: float = Field(0.03, gt=0.0)
+    """An ICP registration whose RMS point-to-line distance exceeds this adds no factor, metres."""
+    icp_cov_scale: float = Field(4.0, ge=1.0)
+    """ICP's covariance (from its normal equations) is multiplied by this: the normal
+    equations ignore the correlation of neighbouring points' errors (dimensionless)."""
+    icp_sigma_xy_m: float = Field(0.01, gt=0.0)
+    """Floor of an ICP factor's x/y standard deviation, metres."""
+    icp_sigma_theta_rad: float = Field(0.002, gt=0.0)
+    """Floor of an ICP factor's heading standard deviation, radians."""
     corrupt_loop_fraction: float = Field(0.0, ge=0.0, le=1.0)
     """Testing: fraction of loop measurements replaced by wrong ones on purpose."""
 
@@ -182,6 +201,10 @@ class ExplorerConfig(_Section):
     """Travel budget in metres; the run ends ``budget_exhausted`` past it."""
     stuck_after: int = Field(8, ge=1)
     """The run ends ``stuck`` after this many consecutive steps with no progress."""
+    trail_scan_m: float = Field(1.0, ge=0.0)
+    """Distance between the scans taken along a leg for a strategy's SLAM front end (dfs:
+    laser odometry between arrivals), metres; 0 takes none. They are not measurements of
+    the paper's Table 2 (those are the scans at arrivals)."""
     window_m: float = Field(16.0, gt=0.0)
     """Side of the square window around the robot in which maps are merged and searched, metres."""
 

@@ -68,12 +68,17 @@ class _Metrics(Observer):
         self.seen = SeenMap(world, reachable)
         self.rows: list[dict[str, Any]] = []
         self._done = 0
+        self._true = sim.true_pose
 
     def on_step(self, step: Step, strategy: Strategy) -> None:
+        # Coverage counts what the measurements saw: scans at arrivals, not those a strategy
+        # takes along its legs to localise (they never enter its maps).
         for rec in self.sim.log[self._done :]:
-            self.seen.add(rec.true_pose, rec.scan)
+            if not rec.along:
+                self.seen.add(rec.true_pose, rec.scan)
+                self._true = rec.true_pose
         self._done = len(self.sim.log)
-        true = self.sim.log[-1].true_pose
+        true = self._true
         est = strategy.arrival_estimates()[-1]
         a, d = step.arrival, step.decision
         self.rows.append(
@@ -173,7 +178,7 @@ def run(
     frame_pose = start_pose.inverse()
     final = strategy.final_map(world.frame, frame_pose)
     tri = final.tristate()
-    true_poses = [r.true_pose for r in sim.log]
+    true_poses = [r.true_pose for r in sim.arrivals]
     est = strategy.arrival_estimates()
     odo = strategy.odometry_estimates()
     n = min(len(true_poses), len(est))

@@ -32,7 +32,7 @@ _MIN_PROGRESS_M = 0.05
 class Sensorimotor(Protocol):
     """What the explorer may do in the world: sense and move (the simulation)."""
 
-    def sense(self) -> Scan: ...
+    def sense(self, along: bool = False) -> Scan: ...
 
     def move(self, u: gtsam.Pose2) -> MoveResult: ...
 
@@ -96,12 +96,13 @@ class Explorer:
         outcome = Outcome(status=BUDGET, reason="step budget exhausted")
         scan = self.body.sense()
         odom: gtsam.Pose2 | None = None
+        trail: list[tuple[gtsam.Pose2, Scan]] = []
         dist = 0.0
         idle = 0
         seen_nodes = 0
         for k in range(self.config.max_steps):
             t0 = time.perf_counter()
-            decision, arrival = self.strategy.arrive(scan, odom, dist)
+            decision, arrival = self.strategy.arrive(scan, odom, dist, trail)
             dt = time.perf_counter() - t0
             step = Step(k, arrival, decision, dt)
             outcome.steps.append(step)
@@ -110,7 +111,7 @@ class Explorer:
             if decision.kind == DONE:
                 outcome.status, outcome.reason = COMPLETE, decision.reason or "done"
                 break
-            odom, dist, contact = self._drive(decision)
+            odom, dist, contact, trail = self._drive(decision)
             step.distance_m, step.contact = dist, contact
             outcome.travel_m += dist
             for ob in self.observers:
@@ -134,24 +135,40 @@ class Explorer:
         log.info("exploration ended: %s (%s)", outcome.status, outcome.reason)
         return outcome
 
-    def _drive(self, decision: Decision) -> tuple[gtsam.Pose2, float, bool]:
+    def _drive(
+        self, decision: Decision
+    ) -> tuple[gtsam.Pose2, float, bool, list[tuple[gtsam.Pose2, Scan]]]:
         """Follow the waypoints by dead reckoning from the departure estimate.
 
-        Returns the odometry of the whole leg (relative pose), its length and whether the
-        robot touched an obstacle (it then stops the leg).
+        Returns the odometry of the whole leg (relative pose), its length, whether the
+        robot touched an obstacle (it then stops the leg) and the trail: for a strategy
+        that asks for it (``Strategy.wants_trail``), a scan every ``trail_scan_m`` metres
+        along the leg with the odometry from the departure to it (the last piece of the
+        leg ends at the arrival, whose scan the caller takes).
         """
         est = decision.departure
         total = gtsam.Pose2()
         dist = 0.0
-        for wx, wy in decision.waypoints[1:]:
+        trail: list[tuple[gtsam.Pose2, Scan]] = []
+        every = self.config.trail_scan_m if self.strategy.wants_trail else 0.0
+        pts = decision.waypoints[1:]
+        for i, (wx, wy) in enumerate(pts):
             dx, dy = float(wx) - est.x(), float(wy) - est.y()
-            if math.hypot(dx, dy) < 1e-6:
+            length = math.hypot(dx, dy)
+            if length < 1e-6:
                 continue
-            target = gtsam.Pose2(float(wx), float(wy), math.atan2(dy, dx))
-            result = self.body.move(est.between(target))
-            est = est.compose(result.odometry)
-            total = total.compose(result.odometry)
-            dist += result.distance_m
-            if result.contact:
-                return total, dist, True
-        return total, dist, False
+            n = max(1, math.ceil(length / every - 1e-9)) if every > 0 else 1
+            heading = math.atan2(dy, dx)
+            x0, y0 = est.x(), est.y()
+            for k in range(1, n + 1):
+                f = k / n
+                target = gtsam.Pose2(x0 + f * dx, y0 + f * dy, heading)
+                result = self.body.move(est.between(target))
+                est = est.compose(result.odometry)
+                total = total.compose(result.odometry)
+                dist += result.distance_m
+                if result.contact:
+                    return total, dist, True, trail
+                if every > 0 and not (k == n and i == len(pts) - 1):
+                    trail.append((total, self.body.sense(along=True)))
+        return total, dist, False, trail

@@ -241,7 +241,7 @@ def test_match_gate_rejects_matches_inconsistent_with_the_graph() -> None:
         measured = predicted.compose(gtsam.Pose2(*offset))
         cov = np.eye(3) * match_sigma**2
         found = MatchResult(measured, 0.9, cov, 100, True)
-        return strat._consistent(prior_cov, measured, found, 7, 1)
+        return strat._consistent(prior_cov, measured, found.tangent_covariance(), 7, 1)
 
     assert gate((0.0, 0.0, 0.0))
     assert gate((0.1, 0.0, 0.0))  # one sigma: d2 = 1

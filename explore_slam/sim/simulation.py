@@ -24,6 +24,8 @@ class SenseRecord:
 
     true_pose: gtsam.Pose2
     scan: Scan
+    along: bool = False
+    """Taken along a leg for localisation (a trail scan), not at an arrival."""
 
 
 @dataclass
@@ -54,11 +56,17 @@ class Simulation:
     def sim_time_s(self) -> float:
         return float(self.robot.sim_time_s)
 
-    def sense(self) -> Scan:
-        """Scan at the true pose (range noise from the run's generator)."""
+    def sense(self, along: bool = False) -> Scan:
+        """Scan at the true pose (range noise from the run's generator); ``along`` marks a
+        scan taken along a leg for localisation rather than at an arrival."""
         scan = self.lidar.scan(self.world, self.robot.true_pose, self.rng)
-        self.log.append(SenseRecord(self.robot.true_pose, scan))
+        self.log.append(SenseRecord(self.robot.true_pose, scan, along))
         return scan
+
+    @property
+    def arrivals(self) -> list[SenseRecord]:
+        """The scans taken at arrivals (the measurements), in order."""
+        return [r for r in self.log if not r.along]
 
     def move(self, u: gtsam.Pose2) -> MoveResult:
         """Execute one relative command; returns what the odometry measured."""

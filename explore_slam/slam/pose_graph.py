@@ -89,6 +89,7 @@ class PoseGraph:
         self._new_values = gtsam.Values()
         self._keys: set[int] = set()
         self._loops: list[tuple[int, int]] = []
+        self._partners: dict[int, list[int]] = {}
         self._loop_since_optimize = False
         self._has_prior = False
         self._dirty = False
@@ -113,34 +114,63 @@ class PoseGraph:
             self._insert(key, pose)
         self._has_prior = True
 
-    def add_odometry(self, i: int, j: int, measured: gtsam.Pose2, distance_m: float) -> None:
+    def add_odometry(
+        self,
+        i: int,
+        j: int,
+        measured: gtsam.Pose2,
+        distance_m: float,
+        covariance: np.ndarray | None = None,
+        floor_sigmas: np.ndarray | None = None,
+    ) -> None:
         """Odometry factor ``i -> j``: ``measured`` is pose ``j`` in the frame of pose ``i``.
 
-        Sigmas grow with the distance driven on the leg, ``distance_m`` (metres, >= 0):
-        ``max(odom_sigma_xy_floor_m, odom_sigma_xy_per_m * d)`` in x and y and
-        ``max(odom_sigma_theta_floor_rad, odom_sigma_theta_per_m * d)`` in heading. If
-        ``j`` is new its initial estimate is ``estimate(i) * measured``. Raises ``KeyError``
-        if ``i`` is unknown.
+        Its covariance is ``covariance`` (3, 3, GTSAM's convention: the motion model's,
+        :func:`explore_slam.slam.odometry.leg_covariance`; None for zero) plus sigmas that
+        grow with the distance driven, ``distance_m`` (metres, >= 0):
+        ``odom_sigma_xy_per_m * d`` in x and y and ``odom_sigma_theta_per_m * d`` in heading,
+        floored by ``odom_sigma_xy_floor_m`` and ``odom_sigma_theta_floor_rad``
+        (:func:`floor_covariance`). With ``floor_sigmas`` (x, y, heading) the measurement
+        is not wheel odometry but already carries its own covariance (laser odometry):
+        ``covariance`` is used alone, floored by ``floor_sigmas``. If ``j`` is new its
+        initial estimate is ``estimate(i) * measured``. Raises ``KeyError`` if ``i`` is unknown.
         """
         if i not in self._keys:
             raise KeyError(f"odometry from unknown key {i}: add a prior or odometry to it first")
         c = self.config
         d = max(0.0, float(distance_m))
-        s_xy = max(c.odom_sigma_xy_floor_m, c.odom_sigma_xy_per_m * d)
-        s_th = max(c.odom_sigma_theta_floor_rad, c.odom_sigma_theta_per_m * d)
-        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([s_xy, s_xy, s_th]))
+        if floor_sigmas is not None:
+            cov = np.zeros((3, 3)) if covariance is None else np.asarray(covariance, dtype=float)
+            floor = np.asarray(floor_sigmas, dtype=float)
+        else:
+            per_m = np.array(
+                [c.odom_sigma_xy_per_m, c.odom_sigma_xy_per_m, c.odom_sigma_theta_per_m]
+            )
+            cov = np.diag((per_m * d) ** 2)
+            if covariance is not None:
+                cov = cov + np.asarray(covariance, dtype=float)
+            floor = np.array(
+                [c.odom_sigma_xy_floor_m, c.odom_sigma_xy_floor_m, c.odom_sigma_theta_floor_rad]
+            )
+        noise = gtsam.noiseModel.Gaussian.Covariance(floor_covariance(cov, floor))
         self._add_factor(gtsam.BetweenFactorPose2(i, j, measured, noise))
         if j not in self._keys:
             self._insert(j, self.pose(i).compose(measured))
 
     def add_loop(
-        self, i: int, j: int, measured: gtsam.Pose2, covariance: np.ndarray | None
+        self,
+        i: int,
+        j: int,
+        measured: gtsam.Pose2,
+        covariance: np.ndarray | None,
+        floor_sigmas: np.ndarray | None = None,
     ) -> None:
         """Loop factor ``i -> j`` from a scan match: ``measured`` is pose ``j`` in frame ``i``.
 
         ``covariance`` (3, 3) of ``measured`` in GTSAM's convention (tangent space at pose
         ``j``: x, y in the frame of ``j``, then heading), or None. It is floored by
-        ``config.loop_sigma_*`` (:func:`floor_covariance`) and wrapped in a Huber m-estimator
+        ``floor_sigmas`` (x, y, heading; default ``config.loop_sigma_*``,
+        :func:`floor_covariance`) and wrapped in a Huber m-estimator
         with threshold ``config.huber_k`` standard deviations, so one wrong match cannot bend the
         whole graph. Both keys must exist already.
         """
@@ -148,16 +178,17 @@ class PoseGraph:
             if k not in self._keys:
                 raise KeyError(f"loop factor on unknown key {k}")
         c = self.config
-        cov = floor_covariance(
-            covariance,
-            np.array([c.loop_sigma_xy_m, c.loop_sigma_xy_m, c.loop_sigma_theta_rad]),
-        )
+        if floor_sigmas is None:
+            floor_sigmas = np.array([c.loop_sigma_xy_m, c.loop_sigma_xy_m, c.loop_sigma_theta_rad])
+        cov = floor_covariance(covariance, np.asarray(floor_sigmas, dtype=float))
         base = gtsam.noiseModel.Gaussian.Covariance(cov)
         robust = gtsam.noiseModel.Robust.Create(
             gtsam.noiseModel.mEstimator.Huber.Create(c.huber_k), base
         )
         self._add_factor(gtsam.BetweenFactorPose2(i, j, measured, robust))
         self._loops.append((i, j))
+        self._partners.setdefault(i, []).append(j)
+        self._partners.setdefault(j, []).append(i)
         self._loop_since_optimize = True
 
     # ------------------------------------------------------------- optimisation
@@ -273,6 +304,10 @@ class PoseGraph:
     def loops(self) -> list[tuple[int, int]]:
         """The ``(i, j)`` of every loop factor, in the order added."""
         return list(self._loops)
+
+    def loop_partners(self, key: int) -> list[int]:
+        """The keys joined to ``key`` by a loop factor, in the order added."""
+        return list(self._partners.get(key, ()))
 
     def __contains__(self, key: object) -> bool:
         return key in self._keys

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -83,11 +84,24 @@ class Strategy(ABC):
 
     name: str = ""
 
+    @property
+    def wants_trail(self) -> bool:
+        """Whether the explorer should take scans along each leg (see :meth:`arrive`)."""
+        return False
+
     @abstractmethod
     def arrive(
-        self, scan: Scan, odometry: gtsam.Pose2 | None, distance_m: float
+        self,
+        scan: Scan,
+        odometry: gtsam.Pose2 | None,
+        distance_m: float,
+        trail: Sequence[tuple[gtsam.Pose2, Scan]] = (),
     ) -> tuple[Decision, Arrival]:
-        """Take the scan at an arrival (odometry since the last one) and decide the next move."""
+        """Take the scan at an arrival (odometry since the last one) and decide the next move.
+
+        ``trail``: scans taken along the leg, each with the odometry from the departure to
+        it (robot frame of the departure), if :attr:`wants_trail`; empty otherwise.
+        """
 
     @abstractmethod
     def arrival_estimates(self) -> list[gtsam.Pose2]:

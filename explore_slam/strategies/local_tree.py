@@ -22,6 +22,7 @@ in the room). ``paper`` keeps registration exactly as Sec. 3.1 describes.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from collections.abc import Sequence
@@ -44,8 +45,10 @@ from explore_slam.frontier import (
 from explore_slam.grid import GridFrame, OccupancyGrid
 from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
+from explore_slam.slam.icp import register
+from explore_slam.slam.odometry import leg_covariance
 from explore_slam.slam.pose_graph import PoseGraph
-from explore_slam.slam.scan_match import MatchResult, match_scan, window_from_covariance
+from explore_slam.slam.scan_match import match_scan, window_from_covariance
 from explore_slam.strategies.base import (
     DONE,
     DOWN,
@@ -98,6 +101,8 @@ class LoopMeasurement:
     """(3, 3) in GTSAM's convention (x, y in the robot's frame, then heading)."""
     score: float
     ok: bool
+    floor: np.ndarray | None = None
+    """Floor sigmas (x, y, heading) of the factor; None for the pose graph's loop floors."""
 
 
 class LocalTreeStrategy(Strategy):
@@ -130,6 +135,7 @@ class LocalTreeStrategy(Strategy):
         """The scan each node's local map was built from, for the final map."""
         self._local_half = config.sensor.max_range_m + 2 * self.res
         self._step = 0
+        self._last_scan: Scan | None = None
 
     # ------------------------------------------------------------ interface
     @property
@@ -168,8 +174,16 @@ class LocalTreeStrategy(Strategy):
         return assemble(self._scans, placed, frame, frame_pose, self.cfg.grid)
 
     # -------------------------------------------------------------- arrival
+    @property
+    def wants_trail(self) -> bool:
+        return self.cfg.slam.enabled and self.cfg.slam.icp
+
     def arrive(
-        self, scan: Scan, odometry: gtsam.Pose2 | None, distance_m: float
+        self,
+        scan: Scan,
+        odometry: gtsam.Pose2 | None,
+        distance_m: float,
+        trail: Sequence[tuple[gtsam.Pose2, Scan]] = (),
     ) -> tuple[Decision, Arrival]:
         key = len(self.key_node)
         pending = self._pending
@@ -184,7 +198,7 @@ class LocalTreeStrategy(Strategy):
             info.kind = "start"
         else:
             assert odometry is not None and pending is not None and pending.target is not None
-            self.graph.add_odometry(key - 1, key, odometry, distance_m)
+            self._add_leg(key, odometry, distance_m, trail, scan, pending)
             self._odometry.append(self._odometry[-1].compose(odometry))
             node = pending.target
             self.key_node.append(node)
@@ -203,7 +217,57 @@ class LocalTreeStrategy(Strategy):
         decision = self._decide(info, scan)
         self._pending = decision
         self._step += 1
+        self._last_scan = scan
         return decision, info
+
+    def _add_leg(
+        self,
+        key: int,
+        odometry: gtsam.Pose2,
+        distance_m: float,
+        trail: Sequence[tuple[gtsam.Pose2, Scan]],
+        scan: Scan,
+        pending: Decision,
+    ) -> None:
+        """The odometry factor of the leg that ended at arrival ``key``.
+
+        Wheel odometry with the motion model's covariance of the leg as planned (its turns
+        weigh most), or, with scans along the leg, laser odometry: each consecutive pair of
+        the departure scan, the trail and the arrival scan registered by ICP from their
+        wheel-odometry offset (a pair ICP cannot register keeps its wheel odometry and the
+        motion model's covariance), composed with its covariance propagated.
+        """
+        motion = self.cfg.motion
+        if not self.wants_trail or self._last_scan is None or not trail:
+            cov = leg_covariance(pending.departure, pending.waypoints, motion)
+            self.graph.add_odometry(key - 1, key, odometry, distance_m, cov)
+            return
+        s = self.cfg.slam
+        chain = [(gtsam.Pose2(), self._last_scan), *trail, (odometry, scan)]
+        total = gtsam.Pose2()
+        cov = np.zeros((3, 3))
+        for (o1, s1), (o2, s2) in itertools.pairwise(chain):
+            guess = o1.between(o2)
+            step, q = (
+                guess,
+                leg_covariance(gtsam.Pose2(), np.array([[guess.x(), guess.y()]]), motion),
+            )
+            r = register(
+                s2.points(), s1.points(), guess, s.icp_max_distance_m, self.cfg.sensor.range_sigma_m
+            )
+            if (
+                r is not None
+                and r.converged
+                and r.inlier_fraction >= s.icp_min_inliers
+                and r.rmse_m <= s.icp_max_rmse_m
+                and _near(r.pose, guess, s.icp_max_distance_m, 0.1)
+            ):
+                step, q = r.pose, r.covariance * s.icp_cov_scale
+            ad = np.asarray(step.inverse().AdjointMap())
+            cov = ad @ cov @ ad.T + q
+            total = total.compose(step)
+        floor = np.array([s.icp_sigma_xy_m, s.icp_sigma_xy_m, s.icp_sigma_theta_rad])
+        self.graph.add_odometry(key - 1, key, total, distance_m, cov, floor_sigmas=floor)
 
     # ---------------------------------------------------------- new nodes
     def _visit_new(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
@@ -221,8 +285,12 @@ class LocalTreeStrategy(Strategy):
         self.node_key[node] = key
         if self.cfg.slam.enabled and self.cfg.slam.register_legs and key > 0:
             self._register_leg(node, key, scan, info)
+        matched: set[int] = {node}
         if self.cfg.slam.enabled and self.cfg.slam.chance_loops and key > 0:
             self._chance_loop(node, key, scan, info)
+        if self.cfg.slam.enabled and key > 0:
+            matched |= {self.key_node[i] for i in self.graph.loop_partners(key)}
+            self._register_neighbours(key, scan, info, matched)
         self._register_children(node, info)
 
     def _cross_check_maps(self, node: int) -> set[int]:
@@ -456,9 +524,13 @@ class LocalTreeStrategy(Strategy):
             if match is None or not match.ok:
                 info.loop_score = match.score if match is not None else float("nan")
             else:
-                self.graph.add_loop(self.node_key[node], key, match.pose, match.covariance)
+                self.graph.add_loop(
+                    self.node_key[node], key, match.pose, match.covariance, match.floor
+                )
                 self.graph.optimize()
                 self._close(node, [node, child], None, "induced", match, key, info)
+            matched = {node} | {self.key_node[i] for i in self.graph.loop_partners(key)}
+            self._register_neighbours(key, scan, info, matched)
         if self.cfg.frontier.cross_check == "neighbours":
             self._register_children(node, info, revisit=True)
 
@@ -475,7 +547,7 @@ class LocalTreeStrategy(Strategy):
         match = self._match(parent, key, scan)
         if match is None or not match.ok:
             return
-        self.graph.add_loop(self.node_key[parent], key, match.pose, match.covariance)
+        self.graph.add_loop(self.node_key[parent], key, match.pose, match.covariance, match.floor)
         self.graph.optimize()
         self._refresh()
         info.extra["leg_match_score"] = match.score
@@ -497,7 +569,9 @@ class LocalTreeStrategy(Strategy):
             match = self._match(other, key, scan)
             if match is None or not match.ok:
                 continue
-            self.graph.add_loop(self.node_key[other], key, match.pose, match.covariance)
+            self.graph.add_loop(
+                self.node_key[other], key, match.pose, match.covariance, match.floor
+            )
             self.graph.optimize()
             positions = {n: self.node_position(n) for n in self.node_key}
             seq = self.tree.shortest_sequence(other, node, positions)
@@ -526,18 +600,90 @@ class LocalTreeStrategy(Strategy):
         wxy, wth = window_from_covariance(cov, self.cfg.slam)
         found = match_scan(pts, grid, self.graph.pose(key), wxy, wth, self.cfg.slam)
         measured = ref.between(found.pose)
-        ok = found.ok and self._consistent(cov, measured, found, node, key)
-        if self.cfg.slam.corrupt_loop_fraction > 0 and ok:
-            if self.rng.random() < self.cfg.slam.corrupt_loop_fraction:
-                # Testing only: a wrong but confident-looking measurement.
-                off = gtsam.Pose2(
-                    float(self.rng.uniform(-2, 2)), float(self.rng.uniform(-2, 2)), 0.3
-                )
-                measured = measured.compose(off)
-        return LoopMeasurement(measured, found.tangent_covariance(), found.score, ok)
+        m_cov, floor = found.tangent_covariance(), None
+        ok = found.ok
+        if ok and self.cfg.slam.icp:
+            # ICP polishes the correlative answer within its basin. Where the two disagree
+            # (the faces of a thin wall, a repeated structure) or ICP finds too little to
+            # pair, neither is trusted.
+            refined = self._icp(node, scan, measured)
+            ok = refined is not None and _near(refined[0], measured, 1.5 * self.res, 0.02)
+            if refined is not None and ok:
+                measured, m_cov, floor = refined
+        measured = self._maybe_corrupt(measured)
+        ok = ok and self._consistent(cov, measured, m_cov, node, key)
+        return LoopMeasurement(measured, m_cov, found.score, ok, floor)
+
+    def _maybe_corrupt(self, measured: gtsam.Pose2) -> gtsam.Pose2:
+        """Testing only (``slam.corrupt_loop_fraction``): replace a measurement, before any
+        check, by a wrong one, as a scan matcher fooled by a repeated structure would give."""
+        if self.cfg.slam.corrupt_loop_fraction <= 0:
+            return measured
+        if self.rng.random() >= self.cfg.slam.corrupt_loop_fraction:
+            return measured
+        off = gtsam.Pose2(float(self.rng.uniform(-2, 2)), float(self.rng.uniform(-2, 2)), 0.3)
+        return measured.compose(off)
+
+    def _icp(
+        self, node: int, scan: Scan, guess: gtsam.Pose2
+    ) -> tuple[gtsam.Pose2, np.ndarray, np.ndarray] | None:
+        """ICP of ``scan`` against ``node``'s own scan from ``guess`` (the arrival in the node's
+        frame): ``(pose, covariance, floor sigmas)`` if it passes ``slam.icp_*``, else None."""
+        s = self.cfg.slam
+        ref = self._scans.get(node)
+        if ref is None:
+            return None
+        r = register(
+            scan.points(), ref.points(), guess, s.icp_max_distance_m, self.cfg.sensor.range_sigma_m
+        )
+        if r is None or not r.converged:
+            return None
+        if r.inlier_fraction < s.icp_min_inliers or r.rmse_m > s.icp_max_rmse_m:
+            return None
+        floor = np.array([s.icp_sigma_xy_m, s.icp_sigma_xy_m, s.icp_sigma_theta_rad])
+        return r.pose, r.covariance * s.icp_cov_scale, floor
+
+    def _register_neighbours(self, key: int, scan: Scan, info: Arrival, skip: set[int]) -> None:
+        """Register arrival ``key`` by ICP with the nearest visited nodes not in ``skip``.
+
+        Up to ``slam.neighbour_matches`` nodes whose estimates lie within
+        ``slam.neighbour_range_m``, from the graph's prediction; each registration that
+        passes ICP's checks and the chi-square gate adds a robust factor (not a loop closure:
+        no maps are merged). The candidates come from the map DB's position arrays, so the
+        work depends on the nodes near the robot, not on the size of the map.
+        """
+        s = self.cfg.slam
+        if not s.icp or s.neighbour_matches == 0:
+            return
+        self.graph.optimize()
+        est = self.graph.pose(key)
+        cands = []
+        for k in self.atlas.nodes_near(est, 0.0):
+            if k in skip or k not in self.node_key:
+                continue
+            p = self.node_estimate(k)
+            d = math.hypot(p.x() - est.x(), p.y() - est.y())
+            if d <= s.neighbour_range_m:
+                cands.append((d, k))
+        added = 0
+        for _, k in sorted(cands)[: s.neighbour_matches]:
+            match = self._match(k, key, scan)
+            if match is None or not match.ok:
+                continue
+            self.graph.add_loop(self.node_key[k], key, match.pose, match.covariance, match.floor)
+            added += 1
+        if added:
+            self.graph.optimize()
+            self._refresh()
+        info.extra["neighbour_factors"] = added
 
     def _consistent(
-        self, prior_cov: np.ndarray, measured: gtsam.Pose2, found: MatchResult, node: int, key: int
+        self,
+        prior_cov: np.ndarray,
+        measured: gtsam.Pose2,
+        match_cov: np.ndarray,
+        node: int,
+        key: int,
     ) -> bool:
         """Chi-square gate of a match against the pose graph's prediction.
 
@@ -549,7 +695,7 @@ class LocalTreeStrategy(Strategy):
         """
         predicted = self.graph.between(self.node_key[node], key)
         xi = np.asarray(gtsam.Pose2.Logmap(predicted.between(measured)), dtype=float)
-        s = np.asarray(prior_cov, dtype=float) + found.tangent_covariance()
+        s = np.asarray(prior_cov, dtype=float) + np.asarray(match_cov, dtype=float)
         try:
             d2 = float(xi @ np.linalg.solve(s, xi))
         except np.linalg.LinAlgError:
@@ -766,3 +912,9 @@ def _apply(pose: gtsam.Pose2, xy: tuple[float, float] | np.ndarray) -> tuple[flo
     """A point of ``pose``'s frame in the outer frame."""
     p = pose.transformFrom(gtsam.Point2(float(xy[0]), float(xy[1])))
     return (float(p[0]), float(p[1]))
+
+
+def _near(a: gtsam.Pose2, b: gtsam.Pose2, xy_m: float, theta_rad: float) -> bool:
+    """``a`` within ``xy_m`` metres and ``theta_rad`` radians of ``b``."""
+    d = a.between(b)
+    return math.hypot(d.x(), d.y()) <= xy_m and abs(d.theta()) <= theta_rad

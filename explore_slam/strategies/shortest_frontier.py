@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -309,8 +309,13 @@ class ShortestFrontierStrategy(Strategy):
 
     # -------------------------------------------------------------- arrival
     def arrive(
-        self, scan: Scan, odometry: gtsam.Pose2 | None, distance_m: float
+        self,
+        scan: Scan,
+        odometry: gtsam.Pose2 | None,
+        distance_m: float,
+        trail: Sequence[tuple[gtsam.Pose2, Scan]] = (),
     ) -> tuple[Decision, Arrival]:
+        # The paper's baseline: the global map at the odometry poses, no scan along the way.
         if odometry is not None:
             self.pose = self.pose.compose(odometry)
         self._estimates.append(self.pose)

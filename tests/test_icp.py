@@ -1,0 +1,113 @@
+"""Point-to-line ICP between raw scans (slam/icp.py): known offsets in a cluttered room,
+one-sided surfaces (the two faces of a thin wall are never paired), a corridor's degenerate
+direction in the covariance, and the checks that refuse a registration."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from explore_slam.config import SensorConfig
+from explore_slam.sim.lidar import Lidar
+from explore_slam.slam.icp import register
+from explore_slam.world import World
+
+RES = 0.05
+
+
+def room_world() -> World:
+    """12 x 10 m room with 0.2 m walls and a few boxes (True = obstacle)."""
+    occ = np.zeros((200, 240), dtype=bool)
+    occ[:4, :] = occ[-4:, :] = occ[:, :4] = occ[:, -4:] = True
+    for r, c, h, w in ((40, 50, 20, 10), (120, 150, 10, 30), (150, 60, 15, 15), (60, 180, 30, 8)):
+        occ[r : r + h, c : c + w] = True
+    return World("room", occ, RES, (0.0, 0.0))
+
+
+def corridor_world() -> World:
+    """A 20 m corridor, 2 m wide, with walls 0.2 m thick and nothing else."""
+    occ = np.ones((80, 400), dtype=bool)
+    occ[20:60, 4:-4] = False
+    return World("corridor", occ, RES, (0.0, 0.0))
+
+
+def thin_wall_world() -> World:
+    """Two 4 m rooms side by side, sharing one 0.2 m wall (x = 6.0..6.2 m)."""
+    occ = np.zeros((120, 244), dtype=bool)
+    occ[:4, :] = occ[-4:, :] = occ[:, :4] = occ[:, -4:] = True
+    occ[:, 120:124] = True
+    return World("thin", occ, RES, (0.0, 0.0))
+
+
+def scan_pair(world: World, a: gtsam.Pose2, b: gtsam.Pose2, seed: int) -> tuple[np.ndarray, ...]:
+    lidar = Lidar(SensorConfig(range_sigma_m=0.01))
+    rng = np.random.default_rng(seed)
+    return lidar.scan(world, b, rng).points(), lidar.scan(world, a, rng).points()
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_recovers_a_known_offset_from_a_perturbed_guess(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    world = room_world()
+    a = gtsam.Pose2(float(rng.uniform(3, 9)), float(rng.uniform(2, 4)), float(rng.uniform(-3, 3)))
+    rel = gtsam.Pose2(
+        float(rng.uniform(-0.8, 0.8)), float(rng.uniform(-0.8, 0.8)), float(rng.uniform(-0.4, 0.4))
+    )
+    b = a.compose(rel)
+    pts, ref = scan_pair(world, a, b, seed)
+    guess = rel.compose(gtsam.Pose2(0.1, -0.08, 0.03))
+    r = register(pts, ref, guess, 0.3, 0.01)
+    assert r is not None and r.converged
+    err = rel.between(r.pose)
+    assert math.hypot(err.x(), err.y()) < 0.01
+    assert abs(err.theta()) < 0.003
+    # The covariance is a proper one, in GTSAM's tangent convention, and small here.
+    assert np.all(np.linalg.eigvalsh(r.covariance) > 0)
+    assert np.sqrt(np.diag(r.covariance)).max() < 0.02
+    assert r.inlier_fraction > 0.5 and r.rmse_m < 0.03
+
+
+def test_corridor_covariance_is_large_along_the_corridor_only() -> None:
+    world = corridor_world()
+    a = gtsam.Pose2(10.0, 2.0, 0.0)
+    rel = gtsam.Pose2(0.3, 0.05, 0.02)
+    pts, ref = scan_pair(world, a, a.compose(rel), 1)
+    r = register(pts, ref, rel, 0.3, 0.01)
+    assert r is not None
+    sd = np.sqrt(np.diag(r.covariance))
+    # x in the scan's frame is along the corridor: no wall constrains it.
+    assert sd[0] > 10 * sd[1]
+    err = rel.between(r.pose)
+    assert abs(err.y()) < 0.01 and abs(err.theta()) < 0.003
+
+
+def test_the_two_faces_of_a_thin_wall_are_never_paired() -> None:
+    """Two robots on either side of a shared wall see only its opposite faces (and the
+    outer walls); pairing face with face would put the registration a wall's thickness off."""
+    world = thin_wall_world()
+    a = gtsam.Pose2(5.2, 3.0, 0.0)  # left room, 0.8 m from the wall
+    b = gtsam.Pose2(7.0, 3.0, 0.0)  # right room, 0.8 m from the wall
+    rel = a.between(b)
+    pts, ref = scan_pair(world, a, b, 2)
+    # A guess 0.2 m off, exactly where the faces would line up.
+    guess = rel.compose(gtsam.Pose2(-0.2, 0.0, 0.0))
+    r = register(pts, ref, guess, 0.3, 0.01)
+    if r is not None:
+        err = rel.between(r.pose)
+        off_by_a_wall = abs(abs(err.x()) - 0.2) < 0.05 and r.inlier_fraction > 0.2
+        assert not off_by_a_wall
+
+
+def test_too_few_points_give_no_registration() -> None:
+    few = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    assert register(few, few, gtsam.Pose2(), 0.3, 0.01) is None
+
+
+def test_disjoint_scans_give_no_registration() -> None:
+    """Scans of places 50 m apart share nothing to pair."""
+    t = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    ring = np.stack([3 * np.cos(t), 3 * np.sin(t)], axis=1)
+    assert register(ring + 50.0, ring, gtsam.Pose2(), 0.3, 0.01) is None
