@@ -186,7 +186,9 @@ def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
 
     Keys: ``scale``, ``planner``, ``seed``, ``world``, ``status``, ``reason``, ``n_steps``,
     ``n_nodes``, ``coverage``, ``cells`` (world rows x cols), ``decision_time_s``
-    (min/max/mean/median/p95), ``quarter_ratio``, ``wall_time_s``, ``decision_times_s``.
+    (min/max/mean/median/p95), ``quarter_ratio``, ``wall_time_s``, ``peak_rss_mb`` (the worker
+    process's peak resident memory after the run; ``peak_rss_before_run_mb`` before it),
+    ``decision_times_s``.
     """
     from explore_slam.experiment import run
     from explore_slam.metrics import quarter_ratio
@@ -196,6 +198,7 @@ def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
     cfg = scaling_config(case)
     world = campus(case.scale, 0)
     observers = [_QueueObserver(case, queue)] if queue is not None else []
+    rss_before = _peak_rss_mb()
     t0 = time.perf_counter()
     res = run(cfg, observers=observers, world=world).result  # type: ignore[arg-type]
     times = [float(t) for t in res["decision_times_s"]]
@@ -213,8 +216,25 @@ def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
         "decision_time_s": res["decision_time_s"],
         "quarter_ratio": quarter_ratio(times),
         "wall_time_s": time.perf_counter() - t0,
+        "peak_rss_mb": _peak_rss_mb(),
+        "peak_rss_before_run_mb": rss_before,
         "decision_times_s": times,
     }
+
+
+def _peak_rss_mb() -> float | None:
+    """Peak resident memory of this process so far, MB (None where not measurable).
+
+    Each scaling case runs in a fresh worker process, so after a run this is that run's
+    peak (the interpreter, gtsam, numba kernels and the run itself)."""
+    try:
+        import resource
+    except ImportError:  # not on this platform
+        return None
+    import sys
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return float(peak) / (1024.0 * 1024.0 if sys.platform == "darwin" else 1024.0)
 
 
 def add_median_ratios(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -269,7 +289,8 @@ def scaling_benchmark(
     ctx = _mp_context()
     with ctx.Manager() as manager:
         queue = manager.Queue()
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        # One fresh worker per case, so each case's peak memory is its own.
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
             pending = {pool.submit(run_scaling_case, c, queue) for c in cases}
             while pending:
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)

@@ -67,6 +67,53 @@ def _build_config(config: Path | None, sets: list[str] | None, **fields: Any) ->
     return build_config(config, sets or [], **fields)
 
 
+#: Top-level settings that ``sweep``, ``soak`` and ``bench`` set for every run themselves,
+#: each with the option that sets it, or (no option) what the verb always uses. A ``--set``
+#: of one of them would be silently replaced, so :func:`_refuse_own_sets` refuses it.
+SWEEP_OWN_KEYS: dict[str, str] = {
+    "world": "--world",
+    "start": "--starts",
+    "start_pose": "--starts",
+    "planner": "--planners",
+    "seed": "--seeds",
+    "noise": "--noise",
+}
+SOAK_OWN_KEYS: dict[str, str] = {
+    "world": "--worlds",
+    "start": "each world's first start",
+    "start_pose": "each world's first start",
+    "planner": "--planners",
+    "seed": "--seed0",
+    "noise": "--noise",
+}
+BENCH_OWN_KEYS: dict[str, str] = {
+    "world": "--sizes",
+    "start": "start 1 of every campus",
+    "start_pose": "start 1 of every campus",
+    "planner": "--planners",
+    "seed": "--seed",
+    "noise": "noise default",
+}
+
+
+def _refuse_own_sets(verb: str, sets: list[str] | None, own: dict[str, str]) -> None:
+    """Raise :class:`ConfigError` for the first ``--set`` whose top-level key ``verb`` sets
+    itself (``own``: key -> the option that sets it, or what the verb always uses).
+
+    Items without ``=`` are left to the config parser, which refuses them with its own message.
+    """
+    for item in sets or []:
+        if "=" not in item:
+            continue
+        parts = [p for p in item.split("=", 1)[0].strip().split(".") if p]  # as apply_overrides
+        if not parts or parts[0] not in own:
+            continue
+        by = own[parts[0]]
+        if by.startswith("--"):
+            raise ConfigError(f"--set {item.strip()} conflicts with {by}; use {by}")
+        raise ConfigError(f"--set {item.strip()} conflicts with {verb}, which always uses {by}")
+
+
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING,
@@ -339,6 +386,7 @@ def sweep(
     from explore_slam.sweep import sweep as run_sweep
 
     _setup_logging(verbose)
+    _refuse_own_sets("sweep", sets, SWEEP_OWN_KEYS)
     if noise not in ("default", "off"):
         raise ConfigError(f"--noise expects default or off, got '{noise}'")
     if engine not in ("local", "dask"):
@@ -467,6 +515,7 @@ def bench(
 
     from explore_slam.bench import kernel_medians
 
+    _refuse_own_sets("bench", sets, BENCH_OWN_KEYS)
     if out is not None and (out.is_dir() or not out.parent.is_dir()):
         raise ConfigError(f"--out expects a file in an existing folder, got '{out}'")
     console = Console()
@@ -580,11 +629,11 @@ def _print_scaling(console: Any, records: list[dict[str, Any]]) -> None:
         title="scaling: decision time per step on campus worlds (noise on)",
         box=box.SIMPLE_HEAD,
         caption="q4/q1: median of the last quarter of steps over the first; "
-        "med/x1: median over the same planner's at x1",
+        "med/x1: median over the same planner's at x1; peak MB: the run's peak resident memory",
     )
     for col in ("size", "planner", "status", "cov.", "nodes", "steps"):
         t.add_column(col, justify="left" if col in ("planner", "status") else "right")
-    for col in ("med ms", "p95 ms", "max ms", "q4/q1", "med/x1"):
+    for col in ("med ms", "p95 ms", "max ms", "q4/q1", "med/x1", "peak MB"):
         t.add_column(col, justify="right")
     for r in records:
         dt = r["decision_time_s"]
@@ -601,6 +650,7 @@ def _print_scaling(console: Any, records: list[dict[str, Any]]) -> None:
             f"{dt['max'] * 1e3:.1f}",
             f"{r['quarter_ratio']:.2f}",
             "–" if ratio is None else f"{ratio:.2f}",
+            "–" if r.get("peak_rss_mb") is None else f"{r['peak_rss_mb']:.0f}",
         )
     console.print(t)
 
@@ -652,6 +702,7 @@ def soak(
     from explore_slam.sweep import parse_name_list
 
     _setup_logging(verbose)
+    _refuse_own_sets("soak", sets, SOAK_OWN_KEYS)
     if out is not None and (out.is_dir() or not out.parent.is_dir()):
         raise ConfigError(f"--out expects a file in an existing folder, got '{out}'")
     planner_list = parse_name_list(planners, "--planners")
