@@ -13,6 +13,7 @@ import functools
 import math
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -224,8 +225,6 @@ def test_visible_fraction_known_answers() -> None:
 
 def test_match_gate_rejects_matches_inconsistent_with_the_graph() -> None:
     """Chi-square gate: offset from the predicted relative pose, under prior + match cov."""
-    import gtsam
-
     from explore_slam.slam.scan_match import MatchResult
 
     cfg = parse_config({"world": "tiny", "grid": {"resolution_m": 0.05}})
@@ -251,3 +250,72 @@ def test_match_gate_rejects_matches_inconsistent_with_the_graph() -> None:
     assert not gate((2.0, 1.5, 0.0))  # an alias two metres away
     # A match that is itself uncertain widens the gate: S = prior + match covariance.
     assert gate((0.2, 0.2, 0.1), match_sigma=0.1)
+
+
+# ------------------------------------------------------- Algorithm 1 re-validation
+def _two_doors_world() -> World:
+    """Rooms A (x < 5 m) and B (x > 5.2 m), 6 m tall, joined by two 1 m doors."""
+    res = 0.1
+    occ = np.ones((60, 110), dtype=bool)
+
+    def free(x0: float, x1: float, y0: float, y1: float) -> None:
+        occ[round(y0 / res) : round(y1 / res), round(x0 / res) : round(x1 / res)] = False
+
+    free(0.2, 5.0, 0.2, 5.8)
+    free(5.2, 10.8, 0.2, 5.8)
+    free(5.0, 5.2, 0.8, 1.8)
+    free(5.0, 5.2, 4.2, 5.2)
+    return World("doors", occ, res, (0.0, 0.0), [(1.0, 1.0, 0.0)])
+
+
+class _Retirements(Observer):
+    """Children retired because their frontier became known, with the step's arrival."""
+
+    def __init__(self) -> None:
+        self.seen: set[int] = set()
+        self.events: list[tuple[int, bool, str]] = []
+
+    def on_step(self, step: Step, strategy: Strategy) -> None:
+        assert isinstance(strategy, LocalTreeStrategy)
+        for n in strategy.tree.nodes.values():
+            if n.retired_reason == "frontier known after a merge" and n.id not in self.seen:
+                self.seen.add(n.id)
+                self.events.append((n.id, step.arrival.merged, step.arrival.kind))
+
+
+def test_child_whose_frontier_became_known_after_a_merge_is_retired() -> None:
+    """Two doors into one room: the root registers a child at each (the paper's
+    cross-check). The robot goes through one door and maps room B; returning, the induced
+    loop merges that child's map into the root's (Algorithm 1), and the child at the other
+    door, whose frontier the merged map now knows, is retired unvisited."""
+    world = _two_doors_world()
+    rec = _Retirements()
+    cfg = parse_config(
+        {
+            "noise": "off",
+            "start": None,
+            "start_pose": list(world.starts[0]),
+            "planner": "dfs",
+            "frontier": {"cross_check": "paper"},
+        }
+    )
+    res = run(cfg, observers=[rec], world=world)
+    assert res.status == "complete" and res.result["coverage"] >= MIN_COVERAGE
+    strat = res.strategy
+    assert isinstance(strat, LocalTreeStrategy)
+    root = strat.tree.nodes[min(strat.tree.nodes)]
+    retired_at_root = [c for c in root.children if c in rec.seen]
+    assert retired_at_root, "the other door's child must be retired"
+    for child_id, merged, kind in rec.events:
+        if child_id not in retired_at_root:
+            continue
+        assert merged and kind == "revisit", "retired on the revisit that merged the maps"
+        child = strat.tree.nodes[child_id]
+        assert child.state is NodeState.RETIRED and child_id not in strat.node_key
+        # Its frontier, placed in the world, is known in the final map: nothing left there.
+        assert child.frontier_xy is not None
+        start = gtsam.Pose2(*world.starts[0])
+        parent = start.compose(strat.node_estimate(root.id))
+        xy = np.array([parent.transformFrom(gtsam.Point2(*p)) for p in child.frontier_xy])
+        rc = world.frame.xy_to_cell(xy)
+        assert (res.map_tristate[rc[:, 0], rc[:, 1]] != -1).mean() >= 0.95

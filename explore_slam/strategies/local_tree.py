@@ -136,6 +136,8 @@ class LocalTreeStrategy(Strategy):
         self._local_half = config.sensor.max_range_m + 2 * self.res
         self._step = 0
         self._last_scan: Scan | None = None
+        self.n_corrupted = 0
+        """Measurements replaced by wrong ones (``slam.corrupt_loop_fraction``, testing)."""
 
     # ------------------------------------------------------------ interface
     @property
@@ -621,6 +623,7 @@ class LocalTreeStrategy(Strategy):
             return measured
         if self.rng.random() >= self.cfg.slam.corrupt_loop_fraction:
             return measured
+        self.n_corrupted += 1
         off = gtsam.Pose2(float(self.rng.uniform(-2, 2)), float(self.rng.uniform(-2, 2)), 0.3)
         return measured.compose(off)
 
