@@ -130,20 +130,32 @@ class Atlas:
         return m1.id
 
     def refresh(self, estimates: dict[int, gtsam.Pose2]) -> None:
-        """Rewrite every member pose (and map placement) from corrected node estimates.
+        """Rewrite the poses of the nodes whose estimates changed (and where their maps lie).
 
-        Only poses change; no grid is touched. Nodes missing from ``estimates`` keep theirs.
+        ``estimates``: the corrected estimate-frame poses of the nodes that moved; every other
+        node keeps its pose in the estimate frame. Only poses change; no grid is touched. The
+        work is the nodes given, plus the members of a map whose reference moved (their poses
+        in that map are relative to it): after a loop the caller passes only the nodes the
+        optimisation moved, which are near the loop, not the whole map.
         """
-        for m in self.maps.values():
+        touched: dict[int, list[int]] = {}
+        for k in estimates:
+            touched.setdefault(self.node_map[k], []).append(k)
+        for mid, ks in touched.items():
+            m = self.maps[mid]
             ref = estimates.get(m.reference)
-            if ref is None:
-                continue
-            self.frame_pose[m.id] = ref
-            ref_inv = ref.inverse()
-            for k in m.poses:
-                est = estimates.get(k)
-                if est is not None:
-                    m.poses[k] = ref_inv.compose(est)
+            if ref is not None:
+                old = self.frame_pose[mid]
+                self.frame_pose[mid] = ref
+                ref_inv = ref.inverse()
+                for k, p in m.poses.items():
+                    est = estimates.get(k)
+                    m.poses[k] = ref_inv.compose(est if est is not None else old.compose(p))
+            else:
+                ref_inv = self.frame_pose[mid].inverse()
+                for k in ks:
+                    m.poses[k] = ref_inv.compose(estimates[k])
+            for k in ks:
                 self._place(k)
 
     def _place(self, node_id: int) -> None:

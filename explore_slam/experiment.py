@@ -79,7 +79,7 @@ class _Metrics(Observer):
                 self._true = rec.true_pose
         self._done = len(self.sim.log)
         true = self._true
-        est = strategy.arrival_estimates()[-1]
+        est = strategy.estimate()
         a, d = step.arrival, step.decision
         self.rows.append(
             {

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -181,7 +181,7 @@ class FrontierTree:
         self,
         start: int,
         goal: int,
-        positions: dict[int, tuple[float, float]],
+        positions: Mapping[int, tuple[float, float]],
         skip: tuple[int, int] | None = None,
     ) -> list[int] | None:
         """A* over Edge+ (Sec. 4.2.1): the shortest node sequence start -> goal.

@@ -187,8 +187,8 @@ def test_refresh_moves_poses_not_grids() -> None:
     corrected = {
         k: p.compose(gtsam.Pose2(*rng.normal(0, [0.3, 0.3, 0.1]))) for k, p in world.items()
     }
-    kept = corrected.pop(7)  # node 7 not in the estimates: it keeps its pose in its map
-    pose7 = atlas.pose_in_map(7)
+    corrected.pop(7)  # node 7 not in the estimates: its estimate did not change
+    est7 = atlas.estimate(7)
     atlas.refresh(corrected)
     for k in world:
         assert atlas.grids[k] is grids[k] and atlas.grids[k].logodds is arrays[k]
@@ -198,8 +198,11 @@ def test_refresh_moves_poses_not_grids() -> None:
         assert_pose(m.poses[m.reference], gtsam.Pose2())
     for k, est in corrected.items():
         assert_pose(atlas.estimate(k), est)
-    assert_pose(atlas.pose_in_map(7), pose7, tol=0.0)
-    assert not np.allclose(atlas.estimate(7).matrix(), kept.matrix(), atol=1e-3)
+    # It keeps its place in the estimate frame, while its pose in its map follows the map's
+    # reference, which moved.
+    assert_pose(atlas.estimate(7), est7)
+    ref7 = atlas.map_of(7).reference
+    assert_pose(atlas.pose_in_map(7), corrected[ref7].between(est7))
 
 
 # --------------------------------------------------------------- rendering

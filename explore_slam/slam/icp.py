@@ -68,49 +68,78 @@ class IcpResult:
     converged: bool
 
 
+@dataclass(frozen=True, eq=False)
+class ReferenceScan:
+    """A reference scan prepared for :func:`register`: its points, their search tree and
+    their oriented line normals. Prepare once per scan that is registered against often."""
+
+    points: np.ndarray
+    """(m, 2) finite endpoints, metres, in the scan's robot frame."""
+    tree: cKDTree
+    normals: np.ndarray
+    """(m, 2) unit normals pointing toward the sensor (the origin)."""
+    has_normal: np.ndarray
+    """bool (m,): the point's neighbourhood is line-like and compact."""
+
+
+def prepare(reference: np.ndarray) -> ReferenceScan:
+    """The :class:`ReferenceScan` of ``reference`` ((m, 2) endpoints in metres)."""
+    ref = np.asarray(reference, dtype=np.float64).reshape(-1, 2)
+    ref = ref[np.all(np.isfinite(ref), axis=1)]
+    tree = cKDTree(ref)
+    if len(ref) < 3:
+        return ReferenceScan(ref, tree, np.zeros_like(ref), np.zeros(len(ref), dtype=bool))
+    normals, ok = line_normals(ref, tree)
+    return ReferenceScan(ref, tree, normals, ok)
+
+
 def line_normals(reference: np.ndarray, tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals (n, 2) of ``reference``'s local lines, pointing toward the sensor at the
     origin, and a bool (n,) of the points that have one (their neighbourhood is line-like and
-    compact)."""
+    compact). The principal axes of each 2 x 2 neighbourhood covariance in closed form."""
     k = min(NORMAL_NEIGHBOURS, len(reference))
     dist, idx = tree.query(reference, k=k)
     nb = reference[idx]  # (n, k, 2)
     centred = nb - nb.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", centred, centred) / k
-    vals, vecs = np.linalg.eigh(cov)  # ascending
-    normals = vecs[:, :, 0]
+    a = np.einsum("nk,nk->n", centred[:, :, 0], centred[:, :, 0]) / k
+    b = np.einsum("nk,nk->n", centred[:, :, 0], centred[:, :, 1]) / k
+    c = np.einsum("nk,nk->n", centred[:, :, 1], centred[:, :, 1]) / k
+    # Major axis at angle phi = atan2(2b, a - c) / 2; the normal is perpendicular to it.
+    phi = 0.5 * np.arctan2(2.0 * b, a - c)
+    normals = np.stack([-np.sin(phi), np.cos(phi)], axis=1)
+    half = np.sqrt(np.maximum(0.25 * (a - c) ** 2 + b * b, 0.0))
+    lo = np.sqrt(np.maximum(0.5 * (a + c) - half, 0.0))
+    hi = np.sqrt(np.maximum(0.5 * (a + c) + half, 0.0))
     # Oriented toward the reference sensor (the origin): the side of the surface it saw.
     flip = np.einsum("ij,ij->i", normals, reference) > 0.0
     normals[flip] *= -1.0
-    spread = np.sqrt(np.maximum(vals, 0.0))
-    flat = spread[:, 0] <= LINE_FLATNESS * np.maximum(spread[:, 1], 1e-12)
+    flat = lo <= LINE_FLATNESS * np.maximum(hi, 1e-12)
     ok = flat & (dist[:, -1] <= NORMAL_MAX_RADIUS_M) & (k >= 3)
     return normals, ok
 
 
 def register(
     points: np.ndarray,
-    reference: np.ndarray,
+    reference: np.ndarray | ReferenceScan,
     guess: gtsam.Pose2,
     max_distance_m: float,
     range_sigma_m: float,
 ) -> IcpResult | None:
     """Point-to-line ICP of ``points`` against ``reference`` from ``guess``.
 
-    ``points`` (n, 2) and ``reference`` (m, 2): finite endpoints in metres in their own robot
-    frames. ``max_distance_m``: pairing distance of the first iteration (the guess's expected
-    error); ``range_sigma_m``: the sensor's range noise, which scales the covariance and the
-    smallest pairing distance. Returns None when either scan has too few points or too few
-    pairs form (nothing to register).
+    ``points`` (n, 2) and ``reference`` (m, 2, or prepared by :func:`prepare`): endpoints in
+    metres in their own robot frames. ``max_distance_m``: pairing distance of the first
+    iteration (the guess's expected error); ``range_sigma_m``: the sensor's range noise, which
+    scales the covariance and the smallest pairing distance. Returns None when either scan
+    has too few points or too few pairs form (nothing to register).
     """
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    ref = np.asarray(reference, dtype=np.float64).reshape(-1, 2)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
-    ref = ref[np.all(np.isfinite(ref), axis=1)]
+    prepared = reference if isinstance(reference, ReferenceScan) else prepare(reference)
+    ref = prepared.points
     if len(pts) < 10 or len(ref) < 10:
         return None
-    tree = cKDTree(ref)
-    normals, has_normal = line_normals(ref, tree)
+    tree, normals, has_normal = prepared.tree, prepared.normals, prepared.has_normal
     x = np.array([guess.x(), guess.y(), guess.theta()], dtype=np.float64)
     floor = MIN_PAIRING_SIGMAS * max(range_sigma_m, 1e-3)
     gate = max(max_distance_m, floor)

@@ -90,6 +90,7 @@ class PoseGraph:
         self._keys: set[int] = set()
         self._loops: list[tuple[int, int]] = []
         self._partners: dict[int, list[int]] = {}
+        self._loop_keys: set[int] = set()  # keys of the loop factors since the last optimize()
         self._loop_since_optimize = False
         self._has_prior = False
         self._dirty = False
@@ -187,6 +188,7 @@ class PoseGraph:
         )
         self._add_factor(gtsam.BetweenFactorPose2(i, j, measured, robust))
         self._loops.append((i, j))
+        self._loop_keys.update((i, j))
         self._partners.setdefault(i, []).append(j)
         self._partners.setdefault(j, []).append(i)
         self._loop_since_optimize = True
@@ -208,10 +210,13 @@ class PoseGraph:
         if self._isam is not None:
             self._isam.update(self._new_factors, self._new_values)
             if self._loop_since_optimize:
-                prev = self._isam.calculateEstimate()
+                # Convergence is watched at the loop factors' keys, where the correction is
+                # largest, so the check costs the same however large the graph is.
+                watch = sorted(self._loop_keys)
+                prev = self._watched(watch)
                 for _ in range(ISAM2_MAX_EXTRA_UPDATES):
                     self._isam.update()
-                    cur = self._isam.calculateEstimate()
+                    cur = self._watched(watch)
                     if _max_step(prev, cur) < ISAM2_CONVERGED_STEP:
                         break
                     prev = cur
@@ -225,6 +230,7 @@ class PoseGraph:
         self._new_factors = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         self._loop_since_optimize = False
+        self._loop_keys.clear()
         self._dirty = False
         self._cov_cache.clear()
         self._marginals = None
@@ -236,6 +242,12 @@ class PoseGraph:
         if key not in self._keys:
             raise KeyError(f"unknown pose key {key}")
         return self._estimate.atPose2(key)
+
+    def pose_array(self) -> np.ndarray:
+        """(n, 3) ``[x, y, theta]`` of every key's estimate, row ``k`` for key ``k`` (keys are
+        0 .. n-1 as the strategies number arrivals); one call into GTSAM, no Python loop."""
+        arr = np.asarray(gtsam.utilities.extractPose2(self._estimate), dtype=float)
+        return arr.reshape(-1, 3)
 
     def poses(self) -> dict[int, gtsam.Pose2]:
         """Every key's estimate, in key order."""
@@ -333,16 +345,20 @@ class PoseGraph:
         self._new_values.insert(key, pose)
         self._dirty = True
 
+    def _watched(self, keys: list[int]) -> list[gtsam.Pose2]:
+        assert self._isam is not None
+        return [self._isam.calculateEstimatePose2(k) for k in keys]
+
     def _batch_marginals(self) -> gtsam.Marginals:
         if self._marginals is None:
             self._marginals = gtsam.Marginals(self._graph, self._estimate)
         return self._marginals
 
 
-def _max_step(a: gtsam.Values, b: gtsam.Values) -> float:
-    """Largest tangent-space change of any pose between two estimates (metres or radians)."""
+def _max_step(a: list[gtsam.Pose2], b: list[gtsam.Pose2]) -> float:
+    """Largest tangent-space change between two lists of the same poses (metres or radians)."""
     step = 0.0
-    for key in a.keys():
-        d = gtsam.Pose2.Logmap(a.atPose2(key).between(b.atPose2(key)))
+    for pa, pb in zip(a, b, strict=True):
+        d = gtsam.Pose2.Logmap(pa.between(pb))
         step = max(step, float(np.max(np.abs(d))))
     return step

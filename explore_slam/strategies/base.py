@@ -107,6 +107,10 @@ class Strategy(ABC):
     def arrival_estimates(self) -> list[gtsam.Pose2]:
         """The estimated pose at every arrival so far (estimate frame), in order."""
 
+    def estimate(self) -> gtsam.Pose2:
+        """The estimated pose at the latest arrival (estimate frame)."""
+        return self.arrival_estimates()[-1]
+
     @abstractmethod
     def odometry_estimates(self) -> list[gtsam.Pose2]:
         """The same poses from odometry alone."""

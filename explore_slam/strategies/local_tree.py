@@ -25,7 +25,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -33,7 +33,7 @@ import gtsam
 import numpy as np
 
 from explore_slam.atlas import Atlas
-from explore_slam.config import RunConfig
+from explore_slam.config import RunConfig, SlamConfig
 from explore_slam.frontier import (
     FrontierResult,
     Segment,
@@ -45,7 +45,7 @@ from explore_slam.frontier import (
 from explore_slam.grid import GridFrame, OccupancyGrid
 from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
-from explore_slam.slam.icp import register
+from explore_slam.slam.icp import ReferenceScan, prepare, register
 from explore_slam.slam.odometry import leg_covariance
 from explore_slam.slam.pose_graph import PoseGraph
 from explore_slam.slam.scan_match import match_scan, window_from_covariance
@@ -74,6 +74,10 @@ _SAME_PLACE_M = 0.5
 #: that sibling's predicted view: within this fraction of the sensor range of its goal.
 _SEEN_FRACTION = 0.8
 _SEEN_RANGE = 0.8
+#: The map DB is refreshed for nodes the pose graph moved by more than this, metres / radians
+#: (a hundredth of a cell: invisible in any rendering).
+_REFRESH_M = 1e-3
+_REFRESH_RAD = 1e-4
 #: Retirement reasons of children no path led to (from the parent, or later).
 _UNREACHABLE = ("unreachable from its parent", "unreachable")
 
@@ -132,6 +136,12 @@ class LocalTreeStrategy(Strategy):
         self.last_window: OccupancyGrid | None = None
         self.last_window_pose = gtsam.Pose2()
         self._scans: dict[int, Scan] = {}
+        self._refs: dict[int, ReferenceScan] = {}
+        # What the map DB holds for each node (estimate frame), to refresh only what moved.
+        self._placed_nodes: list[int] = []
+        self._placed_keys: list[int] = []
+        self._placed = np.zeros((0, 3))
+        """Each node's scan prepared for ICP (search tree, normals), made on first use."""
         """The scan each node's local map was built from, for the final map."""
         self._local_half = config.sensor.max_range_m + 2 * self.res
         self._step = 0
@@ -262,7 +272,7 @@ class LocalTreeStrategy(Strategy):
                 and r.converged
                 and r.inlier_fraction >= s.icp_min_inliers
                 and r.rmse_m <= s.icp_max_rmse_m
-                and _near(r.pose, guess, s.icp_max_distance_m, 0.1)
+                and _within_gate(guess, q, r.pose, r.covariance * s.icp_cov_scale, s)
             ):
                 step, q = r.pose, r.covariance * s.icp_cov_scale
             ad = np.asarray(step.inverse().AdjointMap())
@@ -283,6 +293,9 @@ class LocalTreeStrategy(Strategy):
         integrate(grid, est, scan, self.cfg.grid)
         self._scans[node] = scan
         map_id = self.atlas.add_node(node, grid, est, grid_pose)
+        self._placed_nodes.append(node)
+        self._placed_keys.append(key)
+        self._placed = np.vstack([self._placed, [[est.x(), est.y(), est.theta()]]])
         self.tree.mark_visited(node, map_id)
         self.node_key[node] = key
         if self.cfg.slam.enabled and self.cfg.slam.register_legs and key > 0:
@@ -560,10 +573,10 @@ class LocalTreeStrategy(Strategy):
         parent = self.tree.nodes[node].parent
         gate = self.cfg.slam.chance_gate_m
         cands = []
-        for other, k in self.node_key.items():
-            if other in (node, parent):
+        for other in self.atlas.nodes_near(est, 0.0):
+            if other in (node, parent) or other not in self.node_key:
                 continue
-            p = self.graph.pose(k)
+            p = self.node_estimate(other)
             d = math.hypot(p.x() - est.x(), p.y() - est.y())
             if d <= gate:
                 cands.append((d, other))
@@ -575,8 +588,7 @@ class LocalTreeStrategy(Strategy):
                 self.node_key[other], key, match.pose, match.covariance, match.floor
             )
             self.graph.optimize()
-            positions = {n: self.node_position(n) for n in self.node_key}
-            seq = self.tree.shortest_sequence(other, node, positions)
+            seq = self.tree.shortest_sequence(other, node, _Positions(self))
             if seq is None:
                 seq = [other, node]
             self._close(other, seq, node, "chance", match, key, info)
@@ -633,12 +645,12 @@ class LocalTreeStrategy(Strategy):
         """ICP of ``scan`` against ``node``'s own scan from ``guess`` (the arrival in the node's
         frame): ``(pose, covariance, floor sigmas)`` if it passes ``slam.icp_*``, else None."""
         s = self.cfg.slam
-        ref = self._scans.get(node)
+        ref = self._refs.get(node)
         if ref is None:
-            return None
-        r = register(
-            scan.points(), ref.points(), guess, s.icp_max_distance_m, self.cfg.sensor.range_sigma_m
-        )
+            if node not in self._scans:
+                return None
+            ref = self._refs[node] = prepare(self._scans[node].points())
+        r = register(scan.points(), ref, guess, s.icp_max_distance_m, self.cfg.sensor.range_sigma_m)
         if r is None or not r.converged:
             return None
         if r.inlier_fraction < s.icp_min_inliers or r.rmse_m > s.icp_max_rmse_m:
@@ -719,8 +731,11 @@ class LocalTreeStrategy(Strategy):
         self._refresh()
         key1 = self.node_key[sequence[0]]
         relative = {n: self.graph.between(key1, self.node_key[n]) for n in sequence[1:]}
+        m1_before = self.atlas.node_map[sequence[0]]
+        moving = {self.atlas.node_map[n] for n in sequence} - {m1_before}
+        moved = [k for mid in sorted(moving) for k in self.atlas.maps[mid].nodes]
         m1 = self.atlas.merge_loop(sequence, relative)
-        for k in self.atlas.map_of(sequence[0]).nodes:
+        for k in moved:  # only the members of the maps merged in change map
             self.tree.nodes[k].map_id = m1
         text = format_loop(sequence, current)
         self.loops.append(
@@ -735,7 +750,24 @@ class LocalTreeStrategy(Strategy):
             info.n_retired += self._revalidate(n)
 
     def _refresh(self) -> None:
-        self.atlas.refresh({n: self.graph.pose(k) for n, k in self.node_key.items()})
+        """Bring the map DB's node poses up to the pose graph's, for the nodes that moved.
+
+        One array from GTSAM, compared with what the map DB holds: only nodes that moved by
+        more than ``_REFRESH_M`` / ``_REFRESH_RAD`` are rewritten (a loop moves the nodes
+        near it; the rest of a large map stays put), so the work follows the correction,
+        not the size of the map.
+        """
+        if not self._placed_nodes:
+            return
+        est = self.graph.pose_array()[np.asarray(self._placed_keys)]
+        d = est - self._placed
+        d[:, 2] = np.abs(np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2])))
+        big = (np.abs(d[:, :2]).max(axis=1) > _REFRESH_M) | (d[:, 2] > _REFRESH_RAD)
+        moved = np.flatnonzero(big)
+        if moved.size == 0:
+            return
+        self.atlas.refresh({self._placed_nodes[i]: gtsam.Pose2(*map(float, est[i])) for i in moved})
+        self._placed[moved] = est[moved]
 
     # ------------------------------------------------------------- deciding
     def _grid_frame(self, node: int) -> gtsam.Pose2:
@@ -917,7 +949,49 @@ def _apply(pose: gtsam.Pose2, xy: tuple[float, float] | np.ndarray) -> tuple[flo
     return (float(p[0]), float(p[1]))
 
 
+def _within_gate(
+    predicted: gtsam.Pose2,
+    predicted_cov: np.ndarray,
+    measured: gtsam.Pose2,
+    measured_cov: np.ndarray,
+    config: SlamConfig,
+) -> bool:
+    """Chi-square test of ``measured`` against ``predicted`` (GTSAM's tangent convention):
+    the squared Mahalanobis distance of their offset under the sum of the two covariances is
+    at most ``match_gate_chi2``. Used on the laser odometry of a trail step against its wheel
+    odometry: ICP sliding along a corridor or pairing a thin wall's faces is refused."""
+    xi = np.asarray(gtsam.Pose2.Logmap(predicted.between(measured)), dtype=float)
+    s = np.asarray(predicted_cov, dtype=float) + np.asarray(measured_cov, dtype=float)
+    try:
+        d2 = float(xi @ np.linalg.solve(s + 1e-12 * np.eye(3), xi))
+    except np.linalg.LinAlgError:
+        return False
+    return bool(np.isfinite(d2) and d2 <= config.match_gate_chi2)
+
+
 def _near(a: gtsam.Pose2, b: gtsam.Pose2, xy_m: float, theta_rad: float) -> bool:
     """``a`` within ``xy_m`` metres and ``theta_rad`` radians of ``b``."""
     d = a.between(b)
     return math.hypot(d.x(), d.y()) <= xy_m and abs(d.theta()) <= theta_rad
+
+
+class _Positions(Mapping[int, tuple[float, float]]):
+    """Visited nodes' positions (estimate frame), looked up when asked: A* over Edge+ visits
+    a few nodes near the loop, so no table of every node is built."""
+
+    def __init__(self, strategy: LocalTreeStrategy):
+        self._s = strategy
+
+    def __getitem__(self, node: int) -> tuple[float, float]:
+        if node not in self._s.node_key:
+            raise KeyError(node)
+        return self._s.node_position(node)
+
+    def __contains__(self, node: object) -> bool:
+        return node in self._s.node_key
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._s.node_key)
+
+    def __len__(self) -> int:
+        return len(self._s.node_key)

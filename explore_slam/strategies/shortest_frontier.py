@@ -299,6 +299,9 @@ class ShortestFrontierStrategy(Strategy):
     def arrival_estimates(self) -> list[gtsam.Pose2]:
         return list(self._estimates)
 
+    def estimate(self) -> gtsam.Pose2:
+        return self._estimates[-1]
+
     def odometry_estimates(self) -> list[gtsam.Pose2]:
         return list(self._estimates)
 
