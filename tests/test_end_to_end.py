@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 
+import numpy as np
 import pytest
 
 from explore_slam.config import RunConfig, parse_config
@@ -131,3 +132,34 @@ def test_procedural_worlds_complete(planner: str) -> None:
         if r["status"] != "complete" or r["coverage"] < MIN_COVERAGE_PROCEDURAL:
             low.append((seed, r["status"], round(r["coverage"], 4)))
     assert not low, f"{planner}: {low}"
+
+
+# --------------------------------------------------- SLAM under the default noise
+def _slam_check(cases: list[tuple[str, int]]) -> None:
+    """The SLAM acceptance of DFS under the default noise, one seed: every run complete with
+    coverage >= 0.99; median ATE at most half of odometry's; median map accuracy >= 0.95
+    and above SF's on the same runs."""
+    dfs = [_run(w, s, "dfs", noise="default").result for w, s in cases]
+    sf = [_run(w, s, "sf", noise="default").result for w, s in cases]
+    for r in dfs:
+        where = f"dfs on {r['world']} start {r['start']}"
+        assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
+        assert r["coverage"] >= MIN_COVERAGE, f"{where}: coverage {r['coverage']:.4f}"
+        assert r["n_loop_closures"] > 0
+    ate = float(np.median([r["ate_rmse_m"] for r in dfs]))
+    odo = float(np.median([r["odometry_ate_rmse_m"] for r in dfs]))
+    assert ate <= 0.5 * odo, f"median ATE {ate:.3f} m vs odometry {odo:.3f} m"
+    acc = float(np.median([r["map_accuracy"] for r in dfs]))
+    acc_sf = float(np.median([r["map_accuracy"] for r in sf]))
+    assert acc >= 0.95, f"median map accuracy {acc:.4f}"
+    assert acc > acc_sf, f"dfs {acc:.4f} vs sf {acc_sf:.4f}"
+
+
+def test_slam_under_default_noise_ci_subset() -> None:
+    _slam_check([("corridor", 1), ("corridor", 8), ("hall", 1), ("hall", 6)])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("world", ["corridor", "hall"])
+def test_slam_under_default_noise_every_start(world: str) -> None:
+    _slam_check([(world, s) for s in _starts(world)])
