@@ -365,3 +365,20 @@ def test_members_near_counts_grid_reach() -> None:
     assert [k for k, _ in got] == [1, 2, 4]
     assert_pose(dict(got)[2], gtsam.Pose2(3.3, 0.0, 0.0))
     assert [k for k, _ in atlas.members_near([mids[0]], gtsam.Pose2(), 10.0)] == [1]
+
+
+def test_refresh_of_a_few_nodes_touches_only_those() -> None:
+    """After a loop only the nodes the optimisation moved are passed: the others keep their
+    poses in the estimate frame and in their maps."""
+    world = {k: gtsam.Pose2(k, 0.5 * k, 0.1 * k) for k in range(1, 8)}
+    atlas = build_atlas(world)
+    atlas.merge_loop([1, 2, 3], loop_relative(world, [1, 2, 3]))
+    before = {k: (atlas.estimate(k), atlas.pose_in_map(k)) for k in world}
+    moved = world[3].compose(gtsam.Pose2(0.2, -0.1, 0.05))
+    assert atlas.map_of(3).reference != 3
+    atlas.refresh({3: moved})
+    assert_pose(atlas.estimate(3), moved)
+    for k in world:
+        if k != 3:
+            assert_pose(atlas.estimate(k), before[k][0], tol=0.0)
+            assert_pose(atlas.pose_in_map(k), before[k][1], tol=0.0)
