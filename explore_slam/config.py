@@ -184,6 +184,10 @@ class SlamConfig(_Section):
     icp_cov_scale: float = Field(4.0, ge=1.0)
     """ICP's covariance (from its normal equations) is multiplied by this: the normal
     equations ignore the correlation of neighbouring points' errors (dimensionless)."""
+    trail_gate_inflation: float = Field(9.0, ge=1.0)
+    """In the chi-square gate of a laser-odometry step against its wheel odometry, the wheel
+    odometry's covariance is multiplied by this (dimensionless): the gate is to catch ICP
+    sliding along a corridor, not to trust a turn's rare large wheel error over a good ICP."""
     icp_sigma_xy_m: float = Field(0.01, gt=0.0)
     """Floor of an ICP factor's x/y standard deviation, metres."""
     icp_sigma_theta_rad: float = Field(0.002, gt=0.0)

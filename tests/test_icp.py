@@ -12,7 +12,7 @@ import pytest
 
 from explore_slam.config import SensorConfig
 from explore_slam.sim.lidar import Lidar
-from explore_slam.slam.icp import register
+from explore_slam.slam.icp import DEGENERATE_RATIO, PRIOR_SIGMA, register, without_degenerate
 from explore_slam.world import World
 
 RES = 0.05
@@ -111,3 +111,23 @@ def test_disjoint_scans_give_no_registration() -> None:
     t = np.linspace(0, 2 * np.pi, 200, endpoint=False)
     ring = np.stack([3 * np.cos(t), 3 * np.sin(t)], axis=1)
     assert register(ring + 50.0, ring, gtsam.Pose2(), 0.3, 0.01) is None
+
+
+def test_degenerate_direction_is_emptied_and_others_kept() -> None:
+    """Along the corridor the registration is left to whatever it is fused with; across it,
+    and in heading, its covariance stays as ICP measured it. A well-conditioned one is kept."""
+    world = corridor_world()
+    a = gtsam.Pose2(10.0, 2.0, 0.0)
+    rel = gtsam.Pose2(0.3, 0.05, 0.02)
+    pts, ref = scan_pair(world, a, a.compose(rel), 1)
+    r = register(pts, ref, rel, 0.3, 0.01)
+    assert r is not None
+    cov = without_degenerate(r.covariance, DEGENERATE_RATIO)
+    assert math.sqrt(cov[0, 0]) >= 0.9 * PRIOR_SIGMA
+    # The information along the two well-determined directions is kept exactly.
+    _, vecs = np.linalg.eigh(r.covariance)
+    before, after = np.linalg.inv(r.covariance), np.linalg.inv(cov)
+    for u in vecs[:, :2].T:
+        assert u @ after @ u == pytest.approx(u @ before @ u, rel=1e-6)
+    room = np.diag([1e-6, 2e-6, 4e-7])
+    np.testing.assert_array_equal(without_degenerate(room, DEGENERATE_RATIO), room)

@@ -46,6 +46,9 @@ SETTLED_STEP = 1e-3
 #: Standard deviation of the weak prior that bounds the covariance of unconstrained
 #: directions (metres, or radians for the heading).
 PRIOR_SIGMA = 1.0
+#: A registration direction whose standard deviation exceeds the best one's by more than this
+#: factor is degenerate (see :func:`without_degenerate`).
+DEGENERATE_RATIO = 5.0
 #: Huber threshold of the residuals, metres.
 HUBER_M = 0.03
 #: The pairing distance never shrinks below this many range sigmas (metres once multiplied).
@@ -205,3 +208,30 @@ def register(
         n_pairs=n_pairs,
         converged=converged,
     )
+
+
+def without_degenerate(
+    covariance: np.ndarray, max_ratio: float, lever_m: float = 1.0
+) -> np.ndarray:
+    """``covariance`` (3, 3, GTSAM's convention) with its degenerate directions emptied.
+
+    In the coordinates ``(x, y, lever_m * theta)`` (metres), a direction whose standard
+    deviation is more than ``max_ratio`` times the best-determined one is one the scans hardly
+    constrain (along a featureless corridor): the normal equations claim far too much there, as
+    ICP stops wherever the few constraining points leave it. Such directions get the weak
+    prior's variance (``PRIOR_SIGMA``), so whatever the registration is fused with (odometry, the
+    rest of the pose graph) decides them ("degeneracy-aware" estimation, Zhang, Kaess & Singh,
+    ICRA 2016).
+    """
+    cov = np.asarray(covariance, dtype=float)
+    scale = np.array([1.0, 1.0, lever_m])
+    scaled = cov * scale[:, None] * scale[None, :]
+    vals, vecs = np.linalg.eigh(0.5 * (scaled + scaled.T))
+    vals = np.maximum(vals, 1e-18)
+    degenerate = np.sqrt(vals) > max_ratio * math.sqrt(float(vals[0]))
+    if not degenerate.any():
+        return cov
+    big = (PRIOR_SIGMA * np.array([1.0, 1.0, lever_m])) ** 2
+    vals = np.where(degenerate, np.maximum(vals, big.max()), vals)
+    out = (vecs * vals) @ vecs.T / (scale[:, None] * scale[None, :])
+    return np.asarray(0.5 * (out + out.T))

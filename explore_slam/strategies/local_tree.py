@@ -45,7 +45,13 @@ from explore_slam.frontier import (
 from explore_slam.grid import GridFrame, OccupancyGrid
 from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
-from explore_slam.slam.icp import ReferenceScan, prepare, register
+from explore_slam.slam.icp import (
+    DEGENERATE_RATIO,
+    ReferenceScan,
+    prepare,
+    register,
+    without_degenerate,
+)
 from explore_slam.slam.odometry import leg_covariance
 from explore_slam.slam.pose_graph import PoseGraph
 from explore_slam.slam.scan_match import match_scan, window_from_covariance
@@ -272,9 +278,10 @@ class LocalTreeStrategy(Strategy):
                 and r.converged
                 and r.inlier_fraction >= s.icp_min_inliers
                 and r.rmse_m <= s.icp_max_rmse_m
-                and _within_gate(guess, q, r.pose, r.covariance * s.icp_cov_scale, s)
             ):
-                step, q = r.pose, r.covariance * s.icp_cov_scale
+                c_icp = without_degenerate(r.covariance * s.icp_cov_scale, DEGENERATE_RATIO)
+                if _within_gate(guess, q * s.trail_gate_inflation, r.pose, c_icp, s):
+                    step, q = _fuse(r.pose, c_icp, guess, q)
             ad = np.asarray(step.inverse().AdjointMap())
             cov = ad @ cov @ ad.T + q
             total = total.compose(step)
@@ -656,7 +663,8 @@ class LocalTreeStrategy(Strategy):
         if r.inlier_fraction < s.icp_min_inliers or r.rmse_m > s.icp_max_rmse_m:
             return None
         floor = np.array([s.icp_sigma_xy_m, s.icp_sigma_xy_m, s.icp_sigma_theta_rad])
-        return r.pose, r.covariance * s.icp_cov_scale, floor
+        cov = without_degenerate(r.covariance * s.icp_cov_scale, DEGENERATE_RATIO)
+        return r.pose, cov, floor
 
     def _register_neighbours(self, key: int, scan: Scan, info: Arrival, skip: set[int]) -> None:
         """Register arrival ``key`` by ICP with the nearest visited nodes not in ``skip``.
@@ -947,6 +955,21 @@ def _apply(pose: gtsam.Pose2, xy: tuple[float, float] | np.ndarray) -> tuple[flo
     """A point of ``pose``'s frame in the outer frame."""
     p = pose.transformFrom(gtsam.Point2(float(xy[0]), float(xy[1])))
     return (float(p[0]), float(p[1]))
+
+
+def _fuse(
+    a: gtsam.Pose2, cov_a: np.ndarray, b: gtsam.Pose2, cov_b: np.ndarray
+) -> tuple[gtsam.Pose2, np.ndarray]:
+    """Two independent measurements of one relative pose, fused by their information (linearised
+    at ``a``; covariances in GTSAM's tangent convention): a registration that leaves a direction
+    undetermined (:func:`~explore_slam.slam.icp.without_degenerate`) takes it from the other."""
+    eps = 1e-12 * np.eye(3)
+    info_a = np.linalg.inv(np.asarray(cov_a, dtype=float) + eps)
+    info_b = np.linalg.inv(np.asarray(cov_b, dtype=float) + eps)
+    cov = np.linalg.inv(info_a + info_b)
+    xi_b = np.asarray(gtsam.Pose2.Logmap(a.between(b)), dtype=float)
+    xi = cov @ (info_b @ xi_b)
+    return a.compose(gtsam.Pose2.Expmap(xi)), np.asarray(0.5 * (cov + cov.T))
 
 
 def _within_gate(
