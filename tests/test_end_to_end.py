@@ -96,10 +96,13 @@ def test_result_has_the_contract_keys() -> None:
     assert r["status"] in ("complete", "budget_exhausted", "stuck")
 
 
-def test_noise_off_estimate_is_exact() -> None:
-    r = _run("tiny", 2, "dfs").result
+@pytest.mark.parametrize(("world", "start"), [("tiny", 2), ("corridor", 1)])
+def test_noise_off_estimate_is_exact(world: str, start: int) -> None:
+    """Exact odometry stays exact: no scan match or laser leg may bend it (the pose graph is
+    told the odometry is exact, and laser legs are floored no looser than it)."""
+    r = _run(world, start, "dfs").result
     assert r["odometry_ate_rmse_m"] < 1e-6
-    assert r["ate_rmse_m"] < 0.02
+    assert r["ate_rmse_m"] < 1e-4
 
 
 def test_noise_default_dfs_corrects_drift() -> None:

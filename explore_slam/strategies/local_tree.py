@@ -285,7 +285,12 @@ class LocalTreeStrategy(Strategy):
             ad = np.asarray(step.inverse().AdjointMap())
             cov = ad @ cov @ ad.T + q
             total = total.compose(step)
-        floor = np.array([s.icp_sigma_xy_m, s.icp_sigma_xy_m, s.icp_sigma_theta_rad])
+        # The laser leg is floored like a registration, or like the wheel odometry where that
+        # is tighter (exact under ``noise: off``).
+        floor = np.minimum(
+            [s.icp_sigma_xy_m, s.icp_sigma_xy_m, s.icp_sigma_theta_rad],
+            [s.odom_sigma_xy_floor_m, s.odom_sigma_xy_floor_m, s.odom_sigma_theta_floor_rad],
+        )
         self.graph.add_odometry(key - 1, key, total, distance_m, cov, floor_sigmas=floor)
 
     # ---------------------------------------------------------- new nodes
