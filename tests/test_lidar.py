@@ -8,6 +8,8 @@ import gtsam
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from shapely.geometry import Point, box
 
 from explore_slam.config import SensorConfig
@@ -104,6 +106,33 @@ def test_cast_rays_matches_shapely(seed: int) -> None:
         np.testing.assert_allclose(ranges, ref_r, rtol=0, atol=EXACT_TOL_M)
         n_hits += int(hits.sum())
     assert n_hits > 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 64))
+def test_rays_never_pass_through_a_wall(seed: int, n: int) -> None:
+    """Property: the cells a beam crosses before its end are free, and a beam that hits ends
+    on the boundary of an occupied cell (or the map's edge), for any world and pose."""
+    rng = np.random.default_rng(seed)
+    occ, frame = random_world(rng)
+    x, y = random_free_point(occ, frame, rng)
+    angles = rng.uniform(-math.pi, math.pi, size=n)
+    max_range = float(rng.uniform(0.05, 1.5) * frame.shape[1] * frame.resolution)
+    ranges, hits = cast_rays(occ, frame, x, y, angles, max_range)
+    res = frame.resolution
+    for a, r, h in zip(angles, ranges, hits, strict=True):
+        # Sample the beam up to just before its end: every sample lies in a free cell.
+        t = np.linspace(0.0, max(r - 1e-6, 0.0), max(2, int(r / (0.1 * res)) + 2))
+        px, py = x + t * math.cos(a), y + t * math.sin(a)
+        rc = frame.xy_to_cell(np.stack([px, py], axis=1))
+        inside = frame.contains(rc)
+        assert not occ[rc[inside, 0], rc[inside, 1]].any(), "a beam went through a wall"
+        if h:
+            # Just past the end lies an occupied cell or the outside of the map.
+            end = frame.xy_to_cell(
+                np.array([[x + (r + 1e-6) * math.cos(a), y + (r + 1e-6) * math.sin(a)]])
+            )
+            assert not frame.contains(end)[0] or occ[end[0, 0], end[0, 1]]
 
 
 def test_cast_rays_sees_both_hits_and_misses_over_seeds() -> None:
