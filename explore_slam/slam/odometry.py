@@ -61,8 +61,14 @@ def leg_covariance(
             # tangent at the step's end: e_rot1 displaces the end sideways by s * e_rot1.
             jac = np.array([[0.0, 1.0, 0.0], [s, 0.0, 0.0], [1.0, 0.0, 1.0]])
             q = jac @ np.diag([v_rot1, v_trans, v_rot2]) @ jac.T
-            u = gtsam.Pose2(0.0, 0.0, r).compose(gtsam.Pose2(s, 0.0, 0.0))
-            ad = np.asarray(u.inverse().AdjointMap())
-            cov = ad @ cov @ ad.T + q
+            cov = propagate(cov, gtsam.Pose2(0.0, 0.0, r).compose(gtsam.Pose2(s, 0.0, 0.0)), q)
         x, y, heading = float(wx), float(wy), target
     return np.asarray(0.5 * (cov + cov.T))
+
+
+def propagate(cov: np.ndarray, step: gtsam.Pose2, step_cov: np.ndarray) -> np.ndarray:
+    """The covariance (3, 3, GTSAM's convention) of ``T * step`` from that of ``T`` (``cov``)
+    and that of ``step`` (``step_cov``), the two independent: ``Ad(step^-1) cov Ad(step^-1)^T +
+    step_cov``."""
+    ad = np.asarray(step.inverse().AdjointMap())
+    return np.asarray(ad @ cov @ ad.T + step_cov)

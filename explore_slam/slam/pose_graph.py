@@ -91,7 +91,6 @@ class PoseGraph:
         self._loops: list[tuple[int, int]] = []
         self._partners: dict[int, list[int]] = {}
         self._loop_keys: set[int] = set()  # keys of the loop factors since the last optimize()
-        self._loop_since_optimize = False
         self._has_prior = False
         self._dirty = False
         self._cov_cache: dict[int, np.ndarray] = {}
@@ -191,7 +190,6 @@ class PoseGraph:
         self._loop_keys.update((i, j))
         self._partners.setdefault(i, []).append(j)
         self._partners.setdefault(j, []).append(i)
-        self._loop_since_optimize = True
 
     # ------------------------------------------------------------- optimisation
     def optimize(self) -> None:
@@ -209,7 +207,7 @@ class PoseGraph:
             raise ValueError("the pose graph needs a prior (add_prior) before optimize()")
         if self._isam is not None:
             self._isam.update(self._new_factors, self._new_values)
-            if self._loop_since_optimize:
+            if self._loop_keys:
                 # Convergence is watched at the loop factors' keys, where the correction is
                 # largest, so the check costs the same however large the graph is.
                 watch = sorted(self._loop_keys)
@@ -229,7 +227,6 @@ class PoseGraph:
             ).optimize()
         self._new_factors = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
-        self._loop_since_optimize = False
         self._loop_keys.clear()
         self._dirty = False
         self._cov_cache.clear()

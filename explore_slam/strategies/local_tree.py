@@ -26,6 +26,7 @@ import itertools
 import logging
 import math
 from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 
 import cv2
@@ -52,7 +53,7 @@ from explore_slam.slam.icp import (
     register,
     without_degenerate,
 )
-from explore_slam.slam.odometry import leg_covariance
+from explore_slam.slam.odometry import leg_covariance, propagate
 from explore_slam.slam.pose_graph import PoseGraph
 from explore_slam.slam.scan_match import match_scan, window_from_covariance
 from explore_slam.strategies.base import (
@@ -262,28 +263,19 @@ class LocalTreeStrategy(Strategy):
             return
         s = self.cfg.slam
         chain = [(gtsam.Pose2(), self._last_scan), *trail, (odometry, scan)]
+        points = [c[1].points() for c in chain]
         total = gtsam.Pose2()
         cov = np.zeros((3, 3))
-        for (o1, s1), (o2, s2) in itertools.pairwise(chain):
+        for i, ((o1, _), (o2, _)) in enumerate(itertools.pairwise(chain)):
             guess = o1.between(o2)
-            step, q = (
-                guess,
-                leg_covariance(gtsam.Pose2(), np.array([[guess.x(), guess.y()]]), motion),
-            )
-            r = register(
-                s2.points(), s1.points(), guess, s.icp_max_distance_m, self.cfg.sensor.range_sigma_m
-            )
-            if (
-                r is not None
-                and r.converged
-                and r.inlier_fraction >= s.icp_min_inliers
-                and r.rmse_m <= s.icp_max_rmse_m
-            ):
-                c_icp = without_degenerate(r.covariance * s.icp_cov_scale, DEGENERATE_RATIO)
-                if _within_gate(guess, q * s.trail_gate_inflation, r.pose, c_icp, s):
-                    step, q = _fuse(r.pose, c_icp, guess, q)
-            ad = np.asarray(step.inverse().AdjointMap())
-            cov = ad @ cov @ ad.T + q
+            step = guess
+            q = leg_covariance(gtsam.Pose2(), np.array([[guess.x(), guess.y()]]), motion)
+            found = self._registration(points[i + 1], points[i], guess)
+            if found is not None:
+                pose, c_icp = found
+                if _within_gate(guess, q * s.trail_gate_inflation, pose, c_icp, s):
+                    step, q = _fuse(pose, c_icp, guess, q)
+            cov = propagate(cov, step, q)
             total = total.compose(step)
         # The laser leg is floored like a registration, or like the wheel odometry where that
         # is tighter (exact under ``noise: off``).
@@ -581,18 +573,9 @@ class LocalTreeStrategy(Strategy):
 
     def _chance_loop(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
         """A new node that lands where a visited node already is: verify by scan match."""
-        est = self.graph.pose(key)
         parent = self.tree.nodes[node].parent
-        gate = self.cfg.slam.chance_gate_m
-        cands = []
-        for other in self.atlas.nodes_near(est, 0.0):
-            if other in (node, parent) or other not in self.node_key:
-                continue
-            p = self.node_estimate(other)
-            d = math.hypot(p.x() - est.x(), p.y() - est.y())
-            if d <= gate:
-                cands.append((d, other))
-        for _, other in sorted(cands)[:3]:
+        near = self._visited_near(key, self.cfg.slam.chance_gate_m, {node, parent})
+        for other in near[:3]:
             match = self._match(other, key, scan)
             if match is None or not match.ok:
                 continue
@@ -662,14 +645,25 @@ class LocalTreeStrategy(Strategy):
             if node not in self._scans:
                 return None
             ref = self._refs[node] = prepare(self._scans[node].points())
-        r = register(scan.points(), ref, guess, s.icp_max_distance_m, self.cfg.sensor.range_sigma_m)
+        found = self._registration(scan.points(), ref, guess)
+        if found is None:
+            return None
+        floor = np.array([s.icp_sigma_xy_m, s.icp_sigma_xy_m, s.icp_sigma_theta_rad])
+        return found[0], found[1], floor
+
+    def _registration(
+        self, points: np.ndarray, reference: np.ndarray | ReferenceScan, guess: gtsam.Pose2
+    ) -> tuple[gtsam.Pose2, np.ndarray] | None:
+        """ICP of ``points`` against ``reference`` from ``guess``: the pose and its covariance
+        (scaled by ``slam.icp_cov_scale``, degenerate directions emptied) if the registration
+        passes ``slam.icp_*`` (converged, enough pairs, small residual), else None."""
+        s = self.cfg.slam
+        r = register(points, reference, guess, s.icp_max_distance_m, self.cfg.sensor.range_sigma_m)
         if r is None or not r.converged:
             return None
         if r.inlier_fraction < s.icp_min_inliers or r.rmse_m > s.icp_max_rmse_m:
             return None
-        floor = np.array([s.icp_sigma_xy_m, s.icp_sigma_xy_m, s.icp_sigma_theta_rad])
-        cov = without_degenerate(r.covariance * s.icp_cov_scale, DEGENERATE_RATIO)
-        return r.pose, cov, floor
+        return r.pose, without_degenerate(r.covariance * s.icp_cov_scale, DEGENERATE_RATIO)
 
     def _register_neighbours(self, key: int, scan: Scan, info: Arrival, skip: set[int]) -> None:
         """Register arrival ``key`` by ICP with the nearest visited nodes not in ``skip``.
@@ -684,17 +678,8 @@ class LocalTreeStrategy(Strategy):
         if not s.icp or s.neighbour_matches == 0:
             return
         self.graph.optimize()
-        est = self.graph.pose(key)
-        cands = []
-        for k in self.atlas.nodes_near(est, 0.0):
-            if k in skip or k not in self.node_key:
-                continue
-            p = self.node_estimate(k)
-            d = math.hypot(p.x() - est.x(), p.y() - est.y())
-            if d <= s.neighbour_range_m:
-                cands.append((d, k))
         added = 0
-        for _, k in sorted(cands)[: s.neighbour_matches]:
+        for k in self._visited_near(key, s.neighbour_range_m, skip)[: s.neighbour_matches]:
             match = self._match(k, key, scan)
             if match is None or not match.ok:
                 continue
@@ -704,6 +689,23 @@ class LocalTreeStrategy(Strategy):
             self.graph.optimize()
             self._refresh()
         info.extra["neighbour_factors"] = added
+
+    def _visited_near(
+        self, key: int, radius_m: float, exclude: AbstractSet[int | None]
+    ) -> list[int]:
+        """Visited nodes not in ``exclude`` whose estimates lie within ``radius_m`` of arrival
+        ``key``'s, nearest first (then by id). Found through the map DB's position arrays: the
+        work depends on the nodes near the robot, not on the size of the map."""
+        est = self.graph.pose(key)
+        cands = []
+        for k in self.atlas.nodes_near(est, 0.0):
+            if k in exclude or k not in self.node_key:
+                continue
+            p = self.node_estimate(k)
+            d = math.hypot(p.x() - est.x(), p.y() - est.y())
+            if d <= radius_m:
+                cands.append((d, k))
+        return [k for _, k in sorted(cands)]
 
     def _consistent(
         self,
@@ -722,13 +724,7 @@ class LocalTreeStrategy(Strategy):
         distance) is an alias of the repeated structure, not a measurement of this pose.
         """
         predicted = self.graph.between(self.node_key[node], key)
-        xi = np.asarray(gtsam.Pose2.Logmap(predicted.between(measured)), dtype=float)
-        s = np.asarray(prior_cov, dtype=float) + np.asarray(match_cov, dtype=float)
-        try:
-            d2 = float(xi @ np.linalg.solve(s, xi))
-        except np.linalg.LinAlgError:
-            return False
-        return bool(np.isfinite(d2) and d2 <= self.cfg.slam.match_gate_chi2)
+        return _within_gate(predicted, prior_cov, measured, match_cov, self.cfg.slam)
 
     def _close(
         self,
@@ -986,12 +982,13 @@ def _within_gate(
 ) -> bool:
     """Chi-square test of ``measured`` against ``predicted`` (GTSAM's tangent convention):
     the squared Mahalanobis distance of their offset under the sum of the two covariances is
-    at most ``match_gate_chi2``. Used on the laser odometry of a trail step against its wheel
-    odometry: ICP sliding along a corridor or pairing a thin wall's faces is refused."""
+    at most ``match_gate_chi2``. The gate of every scan match against the pose graph, and of a
+    trail step's laser odometry against its wheel odometry (ICP sliding along a corridor or
+    pairing a thin wall's faces is refused)."""
     xi = np.asarray(gtsam.Pose2.Logmap(predicted.between(measured)), dtype=float)
     s = np.asarray(predicted_cov, dtype=float) + np.asarray(measured_cov, dtype=float)
     try:
-        d2 = float(xi @ np.linalg.solve(s + 1e-12 * np.eye(3), xi))
+        d2 = float(xi @ np.linalg.solve(s, xi))
     except np.linalg.LinAlgError:
         return False
     return bool(np.isfinite(d2) and d2 <= config.match_gate_chi2)
