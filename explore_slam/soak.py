@@ -66,6 +66,16 @@ class SoakTask:
         """The world as a procedural spec (``explore-slam`` accepts it where a sweep does)."""
         return f"random:seed={self.world_seed}"
 
+    def identity(self, world: str) -> dict[str, Any]:
+        """The fields of a :class:`SoakRun` that name this task, with the world's name."""
+        return {
+            "index": self.index,
+            "world_seed": self.world_seed,
+            "spec": self.spec,
+            "world": world,
+            "planner": self.planner,
+        }
+
 
 @dataclass
 class SoakRun:
@@ -121,22 +131,14 @@ def run_task(task: SoakTask) -> SoakRun:
         r = run(cfg, world=world).result
     except Exception as exc:
         return SoakRun(
-            index=task.index,
-            world_seed=task.world_seed,
-            spec=task.spec,
-            world=world_name,
-            planner=task.planner,
+            **task.identity(world_name),
             status="crashed",
             reason=f"{type(exc).__name__}: {exc}",
             wall_time_s=time.perf_counter() - t0,
             traceback=traceback.format_exc(),
         )
     return SoakRun(
-        index=task.index,
-        world_seed=task.world_seed,
-        spec=task.spec,
-        world=world_name,
-        planner=task.planner,
+        **task.identity(world_name),
         status=str(r["status"]),
         reason=str(r["reason"]),
         coverage=float(r["coverage"]),
@@ -287,11 +289,7 @@ class _Worker:
 
 def _lost_run(task: SoakTask, status: str, reason: str, elapsed: float) -> SoakRun:
     return SoakRun(
-        index=task.index,
-        world_seed=task.world_seed,
-        spec=task.spec,
-        world=task.spec,
-        planner=task.planner,
+        **task.identity(task.spec),
         status=status,
         reason=reason,
         wall_time_s=elapsed,
