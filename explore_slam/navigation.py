@@ -575,6 +575,15 @@ def reachable_near(
     return (int(best // cols), int(best % cols))
 
 
+def goal_radii(config: NavigationConfig, resolution: float) -> list[float]:
+    """The goal tolerances to try in turn, in cells: ``goal_tolerance_m``, then
+    ``fallback_goal_tolerance_m`` if it is wider."""
+    radii = [config.goal_tolerance_m / resolution]
+    if config.fallback_goal_tolerance_m > config.goal_tolerance_m:
+        radii.append(config.fallback_goal_tolerance_m / resolution)
+    return radii
+
+
 def _path_to(
     grid: OccupancyGrid,
     dist: np.ndarray,
@@ -596,11 +605,8 @@ def _path_to(
     # (a frontier segment) within it; then the same within the wider fallback tolerance.
     # A frontier seen through a door at a slant is a thin strip whose representative can
     # lie far inside the room while the strip's own cells reach back to the door.
-    radii = [config.goal_tolerance_m / grid.resolution]
-    if config.fallback_goal_tolerance_m > config.goal_tolerance_m:
-        radii.append(config.fallback_goal_tolerance_m / grid.resolution)
     goal_rc = None
-    for radius in radii:
+    for radius in goal_radii(config, grid.resolution):
         goal_rc = reachable_goal(dist, free, goal, radius)
         if goal_rc is None and region is not None:
             goal_rc = reachable_near(dist, free, region, radius)

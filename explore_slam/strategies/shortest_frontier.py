@@ -63,6 +63,7 @@ from explore_slam.navigation import (
     START_SNAP_M,
     distance_field,
     extract_path,
+    goal_radii,
     reachable_goal,
     simplify,
     traversable_mask,
@@ -383,13 +384,11 @@ class ShortestFrontierStrategy(Strategy):
     ) -> tuple[int, int] | None:
         """The goal cell for one representative: :func:`approach_cell` within
         ``navigation.goal_tolerance_m``, else within ``fallback_goal_tolerance_m``."""
-        nav = self.cfg.navigation
-        tol = nav.goal_tolerance_m / self.res
-        goal = approach_cell(dist, free, rep, tol, blocked)
-        wide = nav.fallback_goal_tolerance_m / self.res
-        if goal is None and wide > tol:
-            goal = approach_cell(dist, free, rep, wide, blocked)
-        return goal
+        for radius in goal_radii(self.cfg.navigation, self.res):
+            goal = approach_cell(dist, free, rep, radius, blocked)
+            if goal is not None:
+                return goal
+        return None
 
     def choices(
         self,
