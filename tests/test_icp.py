@@ -12,7 +12,13 @@ import pytest
 
 from explore_slam.config import SensorConfig
 from explore_slam.sim.lidar import Lidar
-from explore_slam.slam.icp import DEGENERATE_RATIO, PRIOR_SIGMA, register, without_degenerate
+from explore_slam.slam.icp import (
+    DEGENERATE_RATIO,
+    PRIOR_SIGMA,
+    IcpResult,
+    register,
+    without_degenerate,
+)
 from explore_slam.world import World
 
 RES = 0.05
@@ -70,13 +76,19 @@ def test_recovers_a_known_offset_from_a_perturbed_guess(seed: int) -> None:
     assert r.inlier_fraction > 0.5 and r.rmse_m < 0.03
 
 
-def test_corridor_covariance_is_large_along_the_corridor_only() -> None:
+def corridor_registration() -> tuple[gtsam.Pose2, IcpResult]:
+    """Two scans 0.3 m apart along the featureless corridor, registered from the truth."""
     world = corridor_world()
     a = gtsam.Pose2(10.0, 2.0, 0.0)
     rel = gtsam.Pose2(0.3, 0.05, 0.02)
     pts, ref = scan_pair(world, a, a.compose(rel), 1)
     r = register(pts, ref, rel, 0.3, 0.01)
     assert r is not None
+    return rel, r
+
+
+def test_corridor_covariance_is_large_along_the_corridor_only() -> None:
+    rel, r = corridor_registration()
     sd = np.sqrt(np.diag(r.covariance))
     # x in the scan's frame is along the corridor: no wall constrains it.
     assert sd[0] > 10 * sd[1]
@@ -116,12 +128,7 @@ def test_disjoint_scans_give_no_registration() -> None:
 def test_degenerate_direction_is_emptied_and_others_kept() -> None:
     """Along the corridor the registration is left to whatever it is fused with; across it,
     and in heading, its covariance stays as ICP measured it. A well-conditioned one is kept."""
-    world = corridor_world()
-    a = gtsam.Pose2(10.0, 2.0, 0.0)
-    rel = gtsam.Pose2(0.3, 0.05, 0.02)
-    pts, ref = scan_pair(world, a, a.compose(rel), 1)
-    r = register(pts, ref, rel, 0.3, 0.01)
-    assert r is not None
+    _, r = corridor_registration()
     cov = without_degenerate(r.covariance, DEGENERATE_RATIO)
     assert math.sqrt(cov[0, 0]) >= 0.9 * PRIOR_SIGMA
     # The information along the two well-determined directions is kept exactly.
