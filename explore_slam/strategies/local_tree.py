@@ -984,11 +984,12 @@ def _within_gate(
     the squared Mahalanobis distance of their offset under the sum of the two covariances is
     at most ``match_gate_chi2``. The gate of every scan match against the pose graph, and of a
     trail step's laser odometry against its wheel odometry (ICP sliding along a corridor or
-    pairing a thin wall's faces is refused)."""
+    pairing a thin wall's faces is refused). The sum is regularised by 1e-12 (m^2, rad^2): under
+    ``noise: off`` a trail step's covariances are all but singular."""
     xi = np.asarray(gtsam.Pose2.Logmap(predicted.between(measured)), dtype=float)
     s = np.asarray(predicted_cov, dtype=float) + np.asarray(measured_cov, dtype=float)
     try:
-        d2 = float(xi @ np.linalg.solve(s, xi))
+        d2 = float(xi @ np.linalg.solve(s + 1e-12 * np.eye(3), xi))
     except np.linalg.LinAlgError:
         return False
     return bool(np.isfinite(d2) and d2 <= config.match_gate_chi2)
