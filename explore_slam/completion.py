@@ -1,0 +1,335 @@
+"""Is the exploration done? The frontier left in a whole estimated map, and where to see it from.
+
+A strategy decides step by step on its own maps (local windows, or the global map) and with its
+own rules; when those say there is nothing left to do, this module checks the claim once, on
+the assembled map, with a plain definition that no strategy's pruning touches:
+
+* **Frontier cell**: a known-free cell with an unknown 4-neighbour, where the unknown mask was
+  first opened by a ``frontier.unknown_opening_cells`` square (the specks a single scan leaves
+  between its beams border nothing), and with no occupied 8-neighbour (a gap in a wall's
+  surface is no frontier, as in Sec. 3.1). Cells outside the grid are unknown.
+* **Frontier group**: an 8-connected set of frontier cells of at least
+  ``frontier.min_segment_cells`` cells.
+* **Reachable**: the robot's body can get onto the group: one of its cells lies within the
+  robot's radius plus a cell of a place its centre can reach from where it stands. A frontier
+  seen through a door the disc does not pass is not reachable.
+  The robot's disc may pass where it fits: the loosest mask is the clearance to occupied
+  cells alone, with the margin of :func:`tight_margin_m` (half a cell diagonal) that keeps
+  the disc off the cells' squares between cell centres. The ground truth's reachable space
+  (coverage) is measured with a margin of a whole cell, so every passage it counts is one the
+  robot can plan through in a map that places the jambs to within a cell.
+* **Approach**: where to scan a group from: a place the robot's centre can reach within the
+  goal tolerance of the group (then the fallback tolerance; measured through known-free
+  cells) that sees the group's representative cell (the one nearest its mean, as Eq. 3: no
+  occupied cell on the straight line between them, so not a place behind a wall's end), on
+  the most cautious mask that reaches it (first the disc kept off
+  unknown cells, with the clearance margin, then the tight margin, then the loosest), never
+  within ``rescan_radius_m`` of a place already scanned from or already set out for: a scan
+  from there saw what it could. A reachable group whose every approach is used up is left,
+  reachable but not observable from anywhere the robot can get: the run is then ``stuck``.
+
+A run is complete only when no reachable group is left (DESIGN.md); a group with an approach
+left is what a strategy should go on to.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from explore_slam.config import FrontierConfig, NavigationConfig
+from explore_slam.grid import FREE, OCCUPIED, UNKNOWN
+from explore_slam.navigation import (
+    START_SNAP_M,
+    distance_field,
+    extract_path,
+    free_distance,
+    goal_radii,
+    simplify,
+    traversable_mask,
+)
+
+__all__ = [
+    "Completion",
+    "FrontierGroup",
+    "check_completion",
+    "frontier_mask",
+    "path_on_safest",
+    "safe_masks",
+    "tight_margin_m",
+]
+
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+_SQUARE = np.ones((3, 3), dtype=np.uint8)
+
+
+def frontier_mask(tristate: np.ndarray, config: FrontierConfig) -> np.ndarray:
+    """Frontier cells of a tri-state grid by the plain definition above: bool ``(rows, cols)``."""
+    tri = np.asarray(tristate)
+    unknown = np.ones((tri.shape[0] + 2, tri.shape[1] + 2), dtype=np.uint8)
+    unknown[1:-1, 1:-1] = tri == UNKNOWN  # the border: outside the grid is unknown
+    k = config.unknown_opening_cells
+    if k > 1:
+        se = np.ones((k, k), dtype=np.uint8)
+        unknown = cv2.morphologyEx(unknown, cv2.MORPH_OPEN, se, borderValue=1)
+    near_unknown = cv2.dilate(unknown, _CROSS)[1:-1, 1:-1].view(bool)
+    near_occ = cv2.dilate((tri == OCCUPIED).view(np.uint8), _SQUARE).view(bool)
+    return (tri == FREE) & near_unknown & ~near_occ
+
+
+def safe_masks(
+    tristate: np.ndarray, resolution: float, robot_radius_m: float, config: NavigationConfig
+) -> Iterator[tuple[str, np.ndarray]]:
+    """The masks a robot should plan on, most cautious first (each built only when asked).
+
+    ``known space``: traversable with the clearance margin, the disc (radius plus half a cell
+    diagonal) off every unknown cell, so a wall not yet seen is never grazed; ``known,
+    tight``: the same with the margin cut to :func:`tight_margin_m` (a door the disc fits
+    through with less room than the margin asks); ``fits``: that clearance to occupied cells
+    alone, unknown cells allowed.
+    """
+    tri = np.asarray(tristate)
+    tight_m = min(config.clearance_margin_m, tight_margin_m(resolution))
+    tight = config.model_copy(update={"clearance_margin_m": tight_m, "unknown_clearance_m": 0.0})
+    plain = config.model_copy(update={"unknown_clearance_m": 0.0})
+    trav = traversable_mask(tri, resolution, robot_radius_m, plain)
+    yield "known space", _off_unknown(tri, trav, resolution, robot_radius_m)
+    fits = traversable_mask(tri, resolution, robot_radius_m, tight)
+    if config.clearance_margin_m > tight_m:
+        yield "known, tight", _off_unknown(tri, fits, resolution, robot_radius_m)
+    yield "fits", fits
+
+
+def tight_margin_m(resolution: float) -> float:
+    """The least clearance margin a plan may keep, metres: half a cell diagonal.
+
+    A mask measures clearance from cell centres (to an occupied cell's centre, minus half a
+    cell), while the robot's centre on a straight segment between traversable cells strays
+    up to half a cell diagonal from the centres it crosses; this margin keeps its disc off
+    the occupied cells' squares all the same.
+    """
+    return resolution / math.sqrt(2.0)
+
+
+def _off_unknown(
+    tri: np.ndarray, traversable: np.ndarray, resolution: float, robot_radius_m: float
+) -> np.ndarray:
+    """The cells of ``traversable`` whose disc (radius plus half a cell diagonal, so a straight
+    segment between such cells keeps the disc there too) lies off every unknown cell."""
+    need = (robot_radius_m + resolution / math.sqrt(2.0)) / resolution + 0.5
+    known = np.zeros((tri.shape[0] + 2, tri.shape[1] + 2), dtype=np.uint8)
+    known[1:-1, 1:-1] = tri != UNKNOWN
+    d = cv2.distanceTransform(known, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    return np.ascontiguousarray(traversable & (d >= need))
+
+
+@dataclass(frozen=True)
+class FrontierGroup:
+    """One group of frontier cells of the checked map."""
+
+    cells: np.ndarray
+    """``(k, 2)`` int64 ``[row, col]``."""
+    reachable: bool
+    """Some cell within the goal tolerance of the group is reachable by the robot."""
+    approach: tuple[int, int] | None = None
+    """Where to scan it from (a reachable cell not used up), or None."""
+    tier: str = ""
+    """The mask the approach was found on (:func:`safe_masks`)."""
+    path_cells: float = math.inf
+    """Path length from the robot to the approach on that mask, cells."""
+
+
+@dataclass(frozen=True)
+class Completion:
+    """The frontier left in a map: every group, reachable or not."""
+
+    groups: list[FrontierGroup]
+
+    @property
+    def reachable(self) -> list[FrontierGroup]:
+        return [g for g in self.groups if g.reachable]
+
+    @property
+    def open(self) -> list[FrontierGroup]:
+        """Groups with an approach left, nearest (by path) first."""
+        out = [g for g in self.groups if g.approach is not None]
+        return sorted(out, key=lambda g: (g.path_cells, g.approach))
+
+    @property
+    def remaining_cells(self) -> int:
+        """Reachable frontier cells (``remaining_frontier_cells`` of ``result.json``)."""
+        return int(sum(len(g.cells) for g in self.reachable))
+
+    @property
+    def complete(self) -> bool:
+        return not self.reachable
+
+
+def check_completion(
+    tristate: np.ndarray,
+    resolution: float,
+    robot_rc: tuple[int, int],
+    robot_radius_m: float,
+    navigation: NavigationConfig,
+    frontier: FrontierConfig,
+    used_rc: np.ndarray | None = None,
+    rescan_radius_m: float = 0.5,
+) -> Completion:
+    """The frontier groups of ``tristate`` (int8 ``(rows, cols)``), each with its approach.
+
+    ``robot_rc`` is the robot's cell; ``used_rc`` ``(k, 2)`` are the cells of places already
+    scanned from or set out for; approaches within ``rescan_radius_m`` of them are used up.
+    """
+    tri = np.asarray(tristate)
+    mask = frontier_mask(tri, frontier)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
+    keep = [j for j in range(1, n) if stats[j, cv2.CC_STAT_AREA] >= frontier.min_segment_cells]
+    if not keep:
+        return Completion([])
+    rows, cols = np.nonzero(mask)
+    lab = labels[rows, cols]
+    order = np.argsort(lab, kind="stable")
+    bounds = np.searchsorted(lab[order], np.arange(n + 1))
+    cells = {
+        j: np.stack(
+            [rows[order[bounds[j] : bounds[j + 1]]], cols[order[bounds[j] : bounds[j + 1]]]], 1
+        )
+        for j in keep
+    }
+    free = tri == FREE
+    occupied = tri == OCCUPIED
+    blocked = _used(tri.shape, used_rc, rescan_radius_m / resolution)
+    radii = goal_radii(navigation, resolution)
+    snap = START_SNAP_M / resolution
+    approach: dict[int, tuple[tuple[int, int], str, float]] = {}
+    dist = np.full(tri.shape, np.inf)
+    for tier, trav in safe_masks(tri, resolution, robot_radius_m, navigation):
+        dist = distance_field(trav, robot_rc, snap_radius_cells=snap)
+        todo = [j for j in keep if j not in approach]
+        if not todo or not np.isfinite(dist).any():
+            continue
+        for j in todo:
+            eye = _representative(cells[j])
+            near = free_distance(free, cells[j], max_cost_cells=max(radii))
+            for radius in radii:
+                goal = _sighted(dist, near, radius, occupied, eye, blocked)
+                if goal is not None:
+                    approach[j] = (goal, tier, float(dist[goal]))
+                    break
+    # The last mask is the loosest: what the robot's body can get onto.
+    body = _within(np.isfinite(dist), (robot_radius_m + resolution) / resolution)
+    reachable = {j for j in keep if body[cells[j][:, 0], cells[j][:, 1]].any()}
+    groups = []
+    for j in keep:
+        a = approach.get(j)
+        groups.append(
+            FrontierGroup(
+                cells=cells[j].astype(np.int64),
+                reachable=j in reachable,
+                approach=None if a is None else a[0],
+                tier="" if a is None else a[1],
+                path_cells=math.inf if a is None else a[2],
+            )
+        )
+    return Completion(groups)
+
+
+def _representative(cells: np.ndarray) -> tuple[int, int]:
+    """The group's cell nearest to its mean cell (as Eq. 3)."""
+    mean = cells.mean(axis=0)
+    k = int(np.argmin(((cells - mean) ** 2).sum(axis=1)))
+    return int(cells[k, 0]), int(cells[k, 1])
+
+
+def _sighted(
+    dist: np.ndarray,
+    near: np.ndarray,
+    radius_cells: float,
+    occupied: np.ndarray,
+    target: tuple[int, int],
+    blocked: np.ndarray | None,
+) -> tuple[int, int] | None:
+    """The reachable cell (finite ``dist``, not ``blocked``) within ``radius_cells`` of a group
+    through free cells (``near``, its free distance) that sees ``target`` (no occupied cell on
+    the straight line between the two centres), nearest to the group first, then by ``dist``;
+    None if there is none. A place behind a wall's end is near the group through free cells
+    but shows nothing of it."""
+    cand = (near <= radius_cells + 1e-9) & np.isfinite(dist)
+    if blocked is not None:
+        cand &= ~blocked
+    idx = np.flatnonzero(cand)
+    if idx.size == 0:
+        return None
+    cols = dist.shape[1]
+    order = idx[np.lexsort((dist.ravel()[idx], near.ravel()[idx]))]
+    rc = np.stack([order // cols, order % cols], axis=1)
+    for lo in range(0, len(rc), 256):
+        batch = rc[lo : lo + 256]
+        seen = _clear_lines(occupied, batch, target)
+        if seen.any():
+            k = int(np.argmax(seen))
+            return int(batch[k, 0]), int(batch[k, 1])
+    return None
+
+
+def _clear_lines(occupied: np.ndarray, eyes: np.ndarray, target: tuple[int, int]) -> np.ndarray:
+    """bool ``(k,)``: whether the straight line from each of ``eyes`` ``(k, 2)`` to ``target``
+    crosses no occupied cell (sampled every half cell; the end cells themselves excluded)."""
+    d = np.asarray(target, dtype=float) - eyes
+    n = int(np.ceil(2.0 * np.hypot(d[:, 0], d[:, 1]).max())) + 2
+    t = np.linspace(0.0, 1.0, n)[1:-1]
+    rr = np.rint(eyes[:, 0:1] + t[None, :] * d[:, 0:1]).astype(np.int64)
+    cc = np.rint(eyes[:, 1:2] + t[None, :] * d[:, 1:2]).astype(np.int64)
+    hit = occupied[rr, cc]
+    return np.asarray(~hit.any(axis=1))
+
+
+def _within(mask: np.ndarray, radius_cells: float) -> np.ndarray:
+    """bool: cells within ``radius_cells`` (between centres) of a cell of ``mask``."""
+    if not mask.any():
+        return np.zeros(mask.shape, dtype=bool)
+    d = cv2.distanceTransform((~mask).view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.asarray(d <= radius_cells + 1e-6)
+
+
+def _used(shape: tuple[int, int], used_rc: np.ndarray | None, radius_cells: float) -> np.ndarray:
+    """bool ``shape``: cells within ``radius_cells`` (between centres) of any of ``used_rc``."""
+    out = np.zeros(shape, dtype=bool)
+    if used_rc is None or len(used_rc) == 0 or radius_cells <= 0:
+        return out
+    pts = np.asarray(used_rc, dtype=np.int64).reshape(-1, 2)
+    seeds = np.ones(shape, dtype=np.uint8)
+    inside = (pts[:, 0] >= 0) & (pts[:, 0] < shape[0]) & (pts[:, 1] >= 0) & (pts[:, 1] < shape[1])
+    seeds[pts[inside, 0], pts[inside, 1]] = 0
+    if not inside.any():
+        return out
+    d = cv2.distanceTransform(seeds, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.asarray(d <= radius_cells + 1e-9)
+
+
+def path_on_safest(
+    tristate: np.ndarray,
+    resolution: float,
+    start_rc: tuple[int, int],
+    goal_rc: tuple[int, int],
+    robot_radius_m: float,
+    navigation: NavigationConfig,
+) -> tuple[np.ndarray, float] | None:
+    """The shortest path to ``goal_rc`` on the most cautious of :func:`safe_masks` that
+    reaches it: waypoint cells ``(m, 2)`` (string-pulled on that mask; the first is the
+    start cell) and the length in cells, or None."""
+    tri = np.asarray(tristate)
+    snap = START_SNAP_M / resolution
+    for _, trav in safe_masks(tri, resolution, robot_radius_m, navigation):
+        dist = distance_field(trav, start_rc, snap_radius_cells=snap)
+        if not np.isfinite(dist[goal_rc]):
+            continue
+        cells = extract_path(dist, goal_rc)
+        if (int(cells[0, 0]), int(cells[0, 1])) != tuple(start_rc):
+            cells = np.vstack([np.asarray([start_rc], dtype=np.int64), cells])
+        return simplify(cells, trav), float(dist[goal_rc])
+    return None

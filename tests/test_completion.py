@@ -1,0 +1,137 @@
+"""The completion check on hand-made maps: frontier cells, reachability, approaches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from explore_slam.completion import (
+    check_completion,
+    frontier_mask,
+    path_on_safest,
+    safe_masks,
+    tight_margin_m,
+)
+from explore_slam.config import FrontierConfig, NavigationConfig
+from explore_slam.grid import FREE, OCCUPIED, UNKNOWN
+
+RES = 0.1
+RADIUS = 0.2
+NAV = NavigationConfig()
+FRONT = FrontierConfig()
+
+
+def _room(rows: int = 40, cols: int = 60) -> np.ndarray:
+    """A walled room, all known free inside."""
+    tri = np.full((rows, cols), FREE, dtype=np.int8)
+    tri[0, :] = tri[-1, :] = tri[:, 0] = tri[:, -1] = OCCUPIED
+    return tri
+
+
+def _check(tri: np.ndarray, robot=(20, 10), used=None):
+    return check_completion(tri, RES, robot, RADIUS, NAV, FRONT, used_rc=used)
+
+
+def test_a_known_room_has_no_frontier() -> None:
+    tri = _room()
+    assert not frontier_mask(tri, FRONT).any()
+    comp = _check(tri)
+    assert comp.complete and comp.remaining_cells == 0 and comp.groups == []
+
+
+def test_the_boundary_of_an_unknown_region_is_frontier() -> None:
+    tri = _room()
+    tri[1:39, 40:59] = UNKNOWN  # the far part of the room, wall to wall, not seen yet
+    mask = frontier_mask(tri, FRONT)
+    assert set(np.nonzero(mask)[1]) == {39}  # the known-free column beside the unknown one
+    # Its cells beside the walls (an occupied 8-neighbour) are no frontier.
+    assert set(np.nonzero(mask)[0]) == set(range(2, 38))
+    comp = _check(tri)
+    assert not comp.complete
+    (g,) = comp.reachable
+    assert comp.remaining_cells == len(g.cells) == 36
+    assert g.approach is not None and g.tier == "known space"
+    # The approach sees the frontier and lies within the goal tolerance of it.
+    d = np.hypot(*(g.cells - np.array(g.approach)).T).min() * RES
+    assert d <= NAV.goal_tolerance_m + 1e-9
+
+
+def test_specks_between_beams_and_gaps_in_a_wall_are_no_frontier() -> None:
+    tri = _room()
+    tri[20, 30] = UNKNOWN  # one cell a scan missed
+    tri[10:12, 45:47] = UNKNOWN  # a 2x2 speck, narrower than the opening
+    tri[1:3, :] = OCCUPIED  # a thick outer wall whose surface was not seen along a stretch
+    tri[3, 20:26] = UNKNOWN
+    assert not frontier_mask(tri, FRONT).any()
+    assert _check(tri).complete
+
+
+def test_a_room_behind_a_door_the_disc_cannot_pass_is_not_reachable() -> None:
+    tri = _room(40, 80)
+    tri[:, 40] = OCCUPIED  # a wall with a door of 5 free cells (the disc is 4 cells wide)
+    tri[18:23, 40] = FREE
+    tri[5:35, 55:79] = UNKNOWN  # the far room, seen only partly through the door
+    comp = _check(tri)
+    assert comp.groups and not comp.reachable and comp.complete
+    # The same door two cells wider lets the robot through: then it is reachable.
+    tri[17:24, 40] = FREE
+    comp = _check(tri)
+    assert comp.reachable and not comp.complete
+
+
+def test_used_places_use_up_the_approaches_but_keep_the_frontier_reachable() -> None:
+    tri = _room()
+    tri[1:39, 40:59] = UNKNOWN
+    first = _check(tri)
+    (g,) = first.groups
+    # Every place the robot can stand within the tolerances, used.
+    used = np.argwhere(tri == FREE)
+    comp = _check(tri, used=used)
+    (h,) = comp.groups
+    assert h.reachable and h.approach is None
+    assert comp.open == [] and not comp.complete and comp.remaining_cells == len(g.cells)
+    # One place used: the next approach is another, at least the rescan radius away.
+    comp = _check(tri, used=np.array([g.approach]))
+    (h,) = comp.groups
+    assert h.approach is not None and h.approach != g.approach
+    assert np.hypot(*np.subtract(h.approach, g.approach)) * RES > 0.5
+
+
+def test_an_approach_sees_its_frontier_past_a_wall_end() -> None:
+    """A pocket beside a wall is near places on the wall's other side through free cells, but
+    only places on its own side show it."""
+    tri = _room(40, 60)
+    tri[1:30, 30] = OCCUPIED  # a wall from the bottom, ending at row 29
+    tri[2:8, 25:30] = UNKNOWN  # a pocket on its left side, near the bottom
+    comp = _check(tri, robot=(10, 45))  # the robot on the right of the wall
+    (g,) = comp.reachable
+    assert g.approach is not None
+    assert g.approach[1] < 30  # on the pocket's side of the wall
+
+
+def test_safe_masks_come_most_cautious_first() -> None:
+    tri = _room(40, 80)
+    tri[:, 40] = OCCUPIED
+    tri[17:24, 40] = FREE  # a door of 7 free cells
+    tri[:, 50] = OCCUPIED
+    tri[18:24, 50] = FREE  # a door of 6: clearance 0.25 m from cell centres, under 0.2 + 0.07
+    tri[1:39, 60:79] = UNKNOWN
+    masks = list(safe_masks(tri, RES, RADIUS, NAV))
+    assert [name for name, _ in masks] == ["known space", "known, tight", "fits"]
+    known, tight, fits = (m for _, m in masks)
+    assert not (known & ~tight).any() and not (tight & ~fits).any()
+    assert tight[20, 40] and fits[20, 40] and not fits[:, 50].any()
+    # Nothing near unknown cells in the cautious masks; the loosest allows it.
+    assert not tight[:, 57:].any() and fits[20, 58]
+    assert tight_margin_m(RES) == pytest.approx(RES / np.sqrt(2))
+
+
+def test_path_on_safest_keeps_off_unknown_where_it_can() -> None:
+    tri = _room()
+    tri[1:39, 40:59] = UNKNOWN
+    found = path_on_safest(tri, RES, (20, 10), (20, 34), RADIUS, NAV)
+    assert found is not None
+    way, length = found
+    assert tuple(way[0]) == (20, 10) and tuple(way[-1]) == (20, 34)
+    assert length == pytest.approx(24.0)
+    assert path_on_safest(tri, RES, (20, 10), (20, 50), RADIUS, NAV) is None  # unknown
