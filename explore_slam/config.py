@@ -211,6 +211,15 @@ class ExplorerConfig(_Section):
     the paper's Table 2 (those are the scans at arrivals)."""
     window_m: float = Field(16.0, gt=0.0)
     """Side of the square window around the robot in which maps are merged and searched, metres."""
+    max_wall_s: float = Field(1800.0, gt=0.0)
+    """Wall-time budget of a run, seconds; the run ends ``budget_exhausted`` past it (a guard
+    against a decision that does not end, beside the step budget)."""
+    stop_distance_m: float = Field(0.01, ge=0.0)
+    """A leg stops short when the stretch ahead would bring the robot's disc within this of a
+    return of the latest scan along it (the local planner's guard), metres."""
+    rescan_radius_m: float = Field(0.5, ge=0.0)
+    """The completion check never sends the robot to see a frontier from within this of a
+    place it already scanned from or set out for, metres (it saw what it could there)."""
 
 
 class ShortestFrontierConfig(_Section):

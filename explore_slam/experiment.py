@@ -109,12 +109,14 @@ class _Metrics(Observer):
                 "distance_m": 0.0,
                 "travel_m": round(self.sim.distance_m, 4),
                 "contact": False,
+                "blocked": False,
             }
         )
 
     def on_move(self, step: Step, strategy: Strategy) -> None:
         self.rows[-1]["distance_m"] = round(step.distance_m, 4)
         self.rows[-1]["contact"] = step.contact
+        self.rows[-1]["blocked"] = step.blocked
 
 
 def resolve_start(config: RunConfig, world: World) -> tuple[float, float, float]:
@@ -166,16 +168,29 @@ def run(
     start_pose = gtsam.Pose2(*start)
     rng = np.random.default_rng(cfg.seed)
     sim = Simulation(world, start_pose, cfg.sensor, cfg.motion, rng)
-    reachable = world.reachable_free((start[0], start[1]), cfg.motion.robot_radius_m)
+    # Coverage counts the free space the robot can reach through passages at least one map
+    # cell wider on each side than its disc: an estimated map places a door's jambs to a cell,
+    # so a narrower door may be closed in every map the robot can make of it.
+    reachable = world.reachable_free(
+        (start[0], start[1]), cfg.motion.robot_radius_m, passage_margin_m=world.resolution
+    )
     metrics = _Metrics(sim, world, reachable)
     if on_setup is not None:
         on_setup(sim, metrics.seen)
     strategy = make_strategy(cfg)
-    explorer = Explorer(strategy, sim, cfg.explorer, [metrics, *(observers or [])])
+    # The final map is exported world-aligned through the start pose; the completion check
+    # looks at that very map.
+    frame_pose = start_pose.inverse()
+    strategy.export_frame = (world.frame, frame_pose)
+    explorer = Explorer(
+        strategy,
+        sim,
+        cfg.explorer,
+        [metrics, *(observers or [])],
+        robot_radius_m=cfg.motion.robot_radius_m,
+    )
     outcome = explorer.run()
 
-    # The final map, world-aligned through the start pose.
-    frame_pose = start_pose.inverse()
     final = strategy.final_map(world.frame, frame_pose)
     tri = final.tristate()
     true_poses = [r.true_pose for r in sim.arrivals]
@@ -196,6 +211,7 @@ def run(
         "noise": cfg.noise,
         "status": outcome.status,
         "reason": outcome.reason,
+        "remaining_frontier_cells": outcome.remaining_frontier_cells,
         "n_steps": len(outcome.steps),
         "n_measurements": n_meas,
         "n_scans": len(sim.log),
@@ -210,6 +226,9 @@ def run(
         "ate_rmse_m": ate_rmse(est[:n], true_poses[:n]),
         "odometry_ate_rmse_m": ate_rmse(odo[:n], true_poses[:n]),
         "contacts": sim.contacts,
+        "n_blocked": outcome.n_blocked,
+        "dropped_segments": dict(sorted(strategy.dropped.items())),
+        "retired_targets": dict(sorted(strategy.retired.items())),
         "decision_time_s": time_stats(times),
         "decision_times_s": times,
         "sim_time_s": sim.sim_time_s,

@@ -4,6 +4,17 @@ The explorer only talks to the simulation through ``sense()`` and ``move()``; it
 reads the world. Decision time is the wall time of the strategy's ``arrive`` call:
 mapping, SLAM update, frontier detection, tree update, target choice and path
 planning (DESIGN.md); simulated sensing and motion are outside it.
+
+Driving is guarded as a robot's local planner guards it: the robot scans every
+``explorer.trail_scan_m`` along a leg and, before each stretch, checks the stretch against
+the latest scan (the scan is taken at the true pose, so in the robot's own frame it is exact
+whatever the drift of the estimate). A stretch that would bring the robot's disc within
+``explorer.stop_distance_m`` of a return stops the leg there; the strategy then decides again
+from where the robot stands, with what that scan showed.
+
+When the strategy says it is done, the run is ``complete`` only if the completion check
+(:mod:`explore_slam.completion`) finds no reachable frontier left in the whole estimated map;
+frontier left that no reachable place showed makes it ``stuck``.
 """
 
 from __future__ import annotations
@@ -15,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import gtsam
+import numpy as np
 
 from explore_slam.config import ExplorerConfig
 from explore_slam.sim.lidar import Scan
@@ -48,6 +60,8 @@ class Step:
     distance_m: float = 0.0
     """Distance driven by the move that followed this decision (odometry), metres."""
     contact: bool = False
+    blocked: bool = False
+    """The leg was stopped short: a scan along it showed the way ahead blocked."""
 
 
 class Observer:
@@ -68,6 +82,10 @@ class Outcome:
     reason: str
     steps: list[Step] = field(default_factory=list)
     travel_m: float = 0.0
+    remaining_frontier_cells: int = 0
+    """Reachable frontier cells in the final estimated map (the completion check)."""
+    n_blocked: int = 0
+    """Legs stopped short because a scan showed the way ahead blocked."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -84,16 +102,19 @@ class Explorer:
         body: Sensorimotor,
         config: ExplorerConfig,
         observers: list[Observer] | None = None,
+        robot_radius_m: float = 0.2,
     ):
         self.strategy = strategy
         self.body = body
         self.config = config
         self.observers = list(observers or [])
+        self.robot_radius_m = robot_radius_m
 
     def run(self) -> Outcome:
         for ob in self.observers:
             ob.on_start(self.strategy)
         outcome = Outcome(status=BUDGET, reason="step budget exhausted")
+        t_start = time.perf_counter()
         scan = self.body.sense()
         odom: gtsam.Pose2 | None = None
         trail: list[tuple[gtsam.Pose2, Scan]] = []
@@ -108,11 +129,17 @@ class Explorer:
             outcome.steps.append(step)
             for ob in self.observers:
                 ob.on_step(step, self.strategy)
+            self.strategy.events.clear()  # each step's explanations, seen by the observers
             if decision.kind == DONE:
                 outcome.status, outcome.reason = COMPLETE, decision.reason or "done"
                 break
-            odom, dist, contact, trail = self._drive(decision)
-            step.distance_m, step.contact = dist, contact
+            if time.perf_counter() - t_start > self.config.max_wall_s:
+                outcome.status = BUDGET
+                outcome.reason = f"wall-time budget of {self.config.max_wall_s:g} s exhausted"
+                break
+            odom, dist, contact, trail, blocked, scan = self._drive(decision, scan)
+            step.distance_m, step.contact, step.blocked = dist, contact, blocked
+            outcome.n_blocked += int(blocked)
             outcome.travel_m += dist
             for ob in self.observers:
                 ob.on_move(step, self.strategy)
@@ -127,31 +154,45 @@ class Explorer:
                 outcome.status = BUDGET
                 outcome.reason = f"travel budget of {self.config.max_travel_m:g} m exhausted"
                 break
-            scan = self.body.sense()
         else:
             outcome.reason = f"step budget of {self.config.max_steps} exhausted"
+        comp = self.strategy.remaining_frontier().completion
+        outcome.remaining_frontier_cells = comp.remaining_cells
+        if outcome.status == COMPLETE and not comp.complete:
+            outcome.status = STUCK
+            outcome.reason = (
+                f"{comp.remaining_cells} reachable frontier cells in {len(comp.reachable)} "
+                "group(s) left that no reachable place showed"
+            )
         for ob in self.observers:
             ob.on_finish(outcome, self.strategy)
         log.info("exploration ended: %s (%s)", outcome.status, outcome.reason)
         return outcome
 
     def _drive(
-        self, decision: Decision
-    ) -> tuple[gtsam.Pose2, float, bool, list[tuple[gtsam.Pose2, Scan]]]:
-        """Follow the waypoints by dead reckoning from the departure estimate.
+        self, decision: Decision, scan: Scan
+    ) -> tuple[gtsam.Pose2, float, bool, list[tuple[gtsam.Pose2, Scan]], bool, Scan]:
+        """Follow the waypoints by dead reckoning from the departure estimate, guarded.
 
-        Returns the odometry of the whole leg (relative pose), its length, whether the
-        robot touched an obstacle (it then stops the leg) and the trail: for a strategy
-        that asks for it (``Strategy.wants_trail``), a scan every ``trail_scan_m`` metres
-        along the leg with the odometry from the departure to it (the last piece of the
-        leg ends at the arrival, whose scan the caller takes).
+        The leg is driven in stretches of at most ``trail_scan_m``, with a scan after each;
+        before each stretch it is checked against the latest scan (``scan`` is the arrival's)
+        and the leg stops short where it is blocked (:func:`blocked_by`).
+
+        Returns the odometry of the whole leg (relative pose), its length, whether the robot
+        touched an obstacle (it then stops the leg), the trail (each scan along the leg with
+        the odometry from the departure to it; for a strategy that asks for it,
+        ``Strategy.wants_trail``, else empty), whether the leg was stopped short, and the
+        scan at the leg's end (the arrival's).
         """
         est = decision.departure
         total = gtsam.Pose2()
         dist = 0.0
-        trail: list[tuple[gtsam.Pose2, Scan]] = []
-        every = self.config.trail_scan_m if self.strategy.wants_trail else 0.0
+        along: list[tuple[gtsam.Pose2, Scan]] = []
+        every = self.config.trail_scan_m
+        reach = self.robot_radius_m + self.config.stop_distance_m
         pts = decision.waypoints[1:]
+        contact = blocked = False
+        last: Scan | None = scan
         for i, (wx, wy) in enumerate(pts):
             dx, dy = float(wx) - est.x(), float(wy) - est.y()
             length = math.hypot(dx, dy)
@@ -163,12 +204,42 @@ class Explorer:
             for k in range(1, n + 1):
                 f = k / n
                 target = gtsam.Pose2(x0 + f * dx, y0 + f * dy, heading)
-                result = self.body.move(est.between(target))
+                u = est.between(target)
+                if last is not None and blocked_by(last, (u.x(), u.y()), reach):
+                    blocked = True
+                    break
+                result = self.body.move(u)
                 est = est.compose(result.odometry)
                 total = total.compose(result.odometry)
                 dist += result.distance_m
                 if result.contact:
-                    return total, dist, True, trail
+                    contact = True
+                    break
+                last = None
                 if every > 0 and not (k == n and i == len(pts) - 1):
-                    trail.append((total, self.body.sense(along=True)))
-        return total, dist, False, trail
+                    last = self.body.sense(along=True)
+                    along.append((total, last))
+            if contact or blocked:
+                break
+        if blocked and along and along[-1][1] is last:
+            along.pop()  # taken where the leg stops: the arrival's scan is taken there instead
+        trail = along if self.strategy.wants_trail else []
+        return total, dist, contact, trail, blocked, self.body.sense()
+
+
+def blocked_by(scan: Scan, stretch_xy: tuple[float, float], reach_m: float) -> bool:
+    """Whether driving straight from the scan's pose to ``stretch_xy`` (metres, in the frame of
+    the scan) brings the robot's centre within ``reach_m`` of a return, and at least a
+    centimetre nearer to it than it stands: the swept disc would touch what the scan sees. A
+    stretch along a wall the robot stands beside is not blocked by it."""
+    pts = scan.points()
+    if len(pts) == 0:
+        return False
+    end = np.asarray(stretch_xy, dtype=float)
+    length2 = float(end @ end)
+    if length2 < 1e-12:
+        return False
+    t = np.clip(pts @ end / length2, 0.0, 1.0)
+    d = np.hypot(*(pts - t[:, None] * end).T)
+    d0 = np.hypot(pts[:, 0], pts[:, 1])
+    return bool(np.any((d < reach_m) & (d < d0 - 0.01)))

@@ -675,16 +675,18 @@ def plan_many(
     robot_radius_m: float,
     config: NavigationConfig,
     regions_xy: list[np.ndarray | None] | None = None,
+    traversable: np.ndarray | None = None,
 ) -> list[Path | None]:
     """:func:`plan` to each of ``goals_xy`` from one start, sharing one mask and one field.
 
     ``regions_xy`` (optional, one entry per goal) are the goals' regions as in
-    :func:`plan`. Returns one entry per goal, in order (``None`` where unreachable); used
-    for the predicted edges ``Edge-`` of all children at once (Table 1).
+    :func:`plan`; ``traversable`` as in :func:`plan`. Returns one entry per goal, in order
+    (``None`` where unreachable); used for the predicted edges ``Edge-`` of all children at
+    once (Table 1).
     """
     if regions_xy is not None and len(regions_xy) != len(goals_xy):
         raise ValueError(f"{len(regions_xy)} regions for {len(goals_xy)} goals")
-    trav, dist, start_rc = _field(grid, start_xy, robot_radius_m, config, None)
+    trav, dist, start_rc = _field(grid, start_xy, robot_radius_m, config, traversable)
     free = grid.free_mask()
     regions = regions_xy if regions_xy is not None else [None] * len(goals_xy)
     return [

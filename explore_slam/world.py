@@ -108,19 +108,21 @@ class World:
                 f"{clearance * self.resolution:.2f} m away, robot radius {robot_radius_m:g} m"
             )
 
-    def reachable_free(self, start_xy: tuple[float, float], robot_radius_m: float) -> np.ndarray:
+    def reachable_free(
+        self, start_xy: tuple[float, float], robot_radius_m: float, passage_margin_m: float = 0.0
+    ) -> np.ndarray:
         """Free cells the robot can reach from ``start_xy`` or touch with its body.
 
-        The robot's centre moves over cells with clearance of at least its radius (distance
-        from the cell centre to the nearest obstacle cell's centre minus half a cell, as
-        :func:`explore_slam.navigation.traversable_mask` measures it; outside the map counts
-        as obstacle); the component holding the start, grown by the radius and kept to free
-        cells, is the space that coverage is measured on. Free space elsewhere is excluded
-        (and counted by :func:`explore_slam.metrics.coverage`).
+        The robot's centre moves over cells with clearance of at least its radius plus
+        ``passage_margin_m`` (distance from the cell centre to the nearest obstacle cell's
+        centre minus half a cell, as :func:`explore_slam.navigation.traversable_mask` measures
+        it; outside the map counts as obstacle); the component holding the start, grown by
+        the radius and kept to free cells, is the space that coverage is measured on. Free
+        space elsewhere is excluded (and counted by :func:`explore_slam.metrics.coverage`).
         """
         dist = ndimage.distance_transform_edt(np.pad(self.free, 1))[1:-1, 1:-1]
         r_cells = robot_radius_m / self.resolution
-        cspace = dist - 0.5 >= r_cells
+        cspace = dist - 0.5 >= r_cells + passage_margin_m / self.resolution - 1e-9
         labels, _ = ndimage.label(cspace, structure=np.ones((3, 3)))
         rc = self.frame.xy_to_cell(np.array([start_xy]))[0]
         lab = labels[rc[0], rc[1]]

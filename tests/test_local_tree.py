@@ -1,10 +1,12 @@
 """Behaviour of the paper's DFS (planner ``dfs``, Sec. 4.1) on small worlds.
 
 Every decision is recorded while the run goes (the tree changes as it runs) and checked
-against the strategy's tree: moves go only to a child of the current node or to its parent,
-never to a sibling; a move down goes to the nearest unvisited child by Edge- distance;
-retired nodes are never visited; children are only registered at the node where the robot
-stands; the tree stays a tree; the run ends only when no unvisited node is left.
+against the strategy's tree: a move down goes to the nearest unvisited child by Edge-
+distance, a move up to the parent and only while an ancestor still has an unvisited child,
+never to a sibling; a move via a visited node follows an actual edge (Edge+) towards an
+unvisited node elsewhere; retired nodes are never visited; children are only registered at
+the node where the robot stands, except those the completion check registers when the tree
+is exhausted; the tree stays a tree; the run ends only when no unvisited node is left.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import pytest
 from explore_slam.config import parse_config
 from explore_slam.experiment import RunResult, run
 from explore_slam.explorer import Observer, Step
-from explore_slam.strategies.base import DONE, DOWN, UP, Strategy
+from explore_slam.strategies.base import DONE, DOWN, UP, VIA, Strategy
 from explore_slam.strategies.local_tree import LocalTreeStrategy, _visible_fraction
 from explore_slam.tree import NodeState
 from explore_slam.world import World
@@ -42,6 +44,12 @@ class Snapshot:
     target_state: NodeState | None
     new_nodes: dict[int, int | None]
     """Nodes created since the previous decision, with their parents."""
+    reason: str = ""
+    pending_above: bool = False
+    """An ancestor of the node had an unvisited child, after the decision."""
+    unvisited_elsewhere: bool = False
+    """Some node of the tree was unvisited before this decision's completion check."""
+    edges_plus: frozenset[tuple[int, int]] = frozenset()
 
 
 class Recorder(Observer):
@@ -74,6 +82,12 @@ class Recorder(Observer):
                 unvisited=sorted(unvisited),
                 target_state=tree.nodes[d.target].state if d.target is not None else None,
                 new_nodes=new,
+                reason=d.reason,
+                pending_above=any(tree.unvisited_children(a) for a in tree.ancestors(node)),
+                unvisited_elsewhere=any(
+                    n.state is NodeState.UNVISITED for n in tree if n.id not in new
+                ),
+                edges_plus=frozenset(tree.edges_plus()),
             )
         )
 
@@ -101,10 +115,16 @@ def _check_dfs(res: RunResult, rec: Recorder) -> None:
         # The step log says the same as the recorder.
         assert row["node"] == snap.node and row["decision"] == snap.kind
         assert row["target"] == ("" if snap.target is None else snap.target)
-        # Children are registered only at the node where the robot stands.
+        by_check = snap.reason == "completion check"
+        # Children are registered only at the node where the robot stands, but for the one
+        # the completion check registers at the visited node nearest to its frontier.
         for k, parent in snap.new_nodes.items():
-            assert (k == 1 and parent is None) or parent == snap.node, (snap.step, k, parent)
-        if snap.kind == DOWN:
+            here = (k == 1 and parent is None) or parent == snap.node
+            assert here or (by_check and k == snap.target), (snap.step, k, parent)
+        if snap.kind == DOWN and by_check:
+            # The tree was exhausted: the check's frontier, registered at this step.
+            assert snap.target in snap.new_nodes and not snap.unvisited_elsewhere, snap
+        elif snap.kind == DOWN:
             assert snap.target is not None
             assert tree.nodes[snap.target].parent == snap.node, "down to a non-child"
             assert snap.target_state is NodeState.UNVISITED
@@ -115,12 +135,22 @@ def _check_dfs(res: RunResult, rec: Recorder) -> None:
             # Up only when no unvisited child is left, and only to the parent.
             assert snap.unvisited == [], snap
             assert snap.parent is not None and snap.target == snap.parent
+            assert snap.pending_above, snap
+        elif snap.kind == VIA:
+            # Towards an unvisited node elsewhere, along an edge travelled before.
+            assert snap.unvisited == [] and not snap.pending_above, snap
+            assert snap.target is not None
+            assert (min(snap.node, snap.target), max(snap.node, snap.target)) in snap.edges_plus
         else:
             assert snap.kind == DONE
             assert snap is rec.snaps[-1]
-            assert snap.parent is None and snap.unvisited == []
-    # Every move goes to the current node's child or parent: never between siblings.
-    moves = [(s.node, s.target) for s in rec.snaps if s.target is not None]
+            assert snap.unvisited == [] and not snap.pending_above
+    # Down and up moves go to the current node's child or parent: never between siblings.
+    moves = [
+        (s.node, s.target)
+        for s in rec.snaps
+        if s.kind in (DOWN, UP) and s.reason != "completion check"
+    ]
     for a, b in moves:
         assert tree.nodes[b].parent == a or tree.nodes[a].parent == b, (a, b)
     # Consecutive arrivals agree with the decisions that led to them.
@@ -254,7 +284,8 @@ def test_match_gate_rejects_matches_inconsistent_with_the_graph() -> None:
 
 # ------------------------------------------------------- Algorithm 1 re-validation
 def _two_doors_world() -> World:
-    """Rooms A (x < 5 m) and B (x > 5.2 m), 6 m tall, joined by two 1 m doors."""
+    """Rooms A (x < 5 m) and B (x > 7 m), 6 m tall, joined by two 1 m wide, 2 m long
+    passages: the robot must go through one to see room B."""
     res = 0.1
     occ = np.ones((60, 110), dtype=bool)
 
@@ -262,9 +293,9 @@ def _two_doors_world() -> World:
         occ[round(y0 / res) : round(y1 / res), round(x0 / res) : round(x1 / res)] = False
 
     free(0.2, 5.0, 0.2, 5.8)
-    free(5.2, 10.8, 0.2, 5.8)
-    free(5.0, 5.2, 0.8, 1.8)
-    free(5.0, 5.2, 4.2, 5.2)
+    free(7.0, 10.8, 0.2, 5.8)
+    free(5.0, 7.0, 0.8, 1.8)
+    free(5.0, 7.0, 4.2, 5.2)
     return World("doors", occ, res, (0.0, 0.0), [(1.0, 1.0, 0.0)])
 
 
@@ -284,10 +315,10 @@ class _Retirements(Observer):
 
 
 def test_child_whose_frontier_became_known_after_a_merge_is_retired() -> None:
-    """Two doors into one room: the root registers a child at each (the paper's
-    cross-check). The robot goes through one door and maps room B; returning, the induced
-    loop merges that child's map into the root's (Algorithm 1), and the child at the other
-    door, whose frontier the merged map now knows, is retired unvisited."""
+    """Two passages into one room: the root registers a child at each (the paper's
+    cross-check). The robot goes through one passage and maps room B; returning, the induced
+    loops merge that branch's maps into the root's (Algorithm 1), and the child at the other
+    passage, whose frontier the merged map now knows, is retired unvisited."""
     world = _two_doors_world()
     rec = _Retirements()
     cfg = parse_config(

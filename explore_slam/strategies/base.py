@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -10,12 +11,14 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from explore_slam.config import GridConfig
+from explore_slam.completion import Completion, FrontierGroup, check_completion, path_on_safest
+from explore_slam.config import GridConfig, RunConfig
 from explore_slam.grid import GridFrame, OccupancyGrid
 from explore_slam.sim.lidar import Scan
 
-#: Kinds of decision: go down to a child, up to the parent, to an SF goal, or stop.
-DOWN, UP, GOAL, DONE = "down", "up", "goal", "done"
+#: Kinds of decision: go down to a child, up to the parent, to a visited node on the way to a
+#: node elsewhere in the tree, to an SF goal, or stop.
+DOWN, UP, VIA, GOAL, DONE = "down", "up", "via", "goal", "done"
 
 
 def integrate(grid: OccupancyGrid, pose: gtsam.Pose2, scan: Scan, config: GridConfig) -> None:
@@ -42,12 +45,52 @@ def assemble(
     return grid
 
 
+@dataclass(frozen=True)
+class FrontierCheck:
+    """One completion check: its answer and the map it looked at."""
+
+    completion: Completion
+    frame: GridFrame
+    """The frame the whole map was rendered in."""
+    frame_pose: gtsam.Pose2
+    """That frame's pose in the estimate frame."""
+    tristate: np.ndarray
+    """The map, int8 ``frame.shape``."""
+    robot_rc: tuple[int, int]
+    """The robot's cell in it."""
+
+    def to_estimate(self, rc: np.ndarray) -> np.ndarray:
+        """Cells ``(k, 2)`` of the frame to their centres in the estimate frame, ``(k, 2)`` m."""
+        xy = self.frame.cell_to_xy(rc)
+        m = self.frame_pose.matrix()
+        return np.asarray(xy @ m[:2, :2].T + m[:2, 2]).reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class Onward:
+    """Where the completion check sends a strategy that thought it was done."""
+
+    check: FrontierCheck
+    group: FrontierGroup
+    waypoints: np.ndarray
+    """``(m, 2)`` estimate frame, metres; the first is the robot's estimate."""
+    length_m: float
+
+    @property
+    def goal_xy(self) -> tuple[float, float]:
+        return float(self.waypoints[-1][0]), float(self.waypoints[-1][1])
+
+    def frontier_xy(self) -> np.ndarray:
+        """The group's cells in the estimate frame, ``(k, 2)`` metres."""
+        return self.check.to_estimate(self.group.cells)
+
+
 @dataclass
 class Decision:
     """Where to go next, decided at an arrival."""
 
     kind: str
-    """One of DOWN, UP, GOAL (SF) or DONE."""
+    """One of DOWN, UP, VIA, GOAL (SF) or DONE."""
     waypoints: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     """(m, 2) path in the estimate frame (metres); the first is where the robot stands."""
     departure: gtsam.Pose2 = field(default_factory=gtsam.Pose2)
@@ -83,6 +126,112 @@ class Strategy(ABC):
     """An exploration strategy: it maps, localises and decides; the explorer drives."""
 
     name: str = ""
+    cfg: RunConfig
+
+    export_frame: tuple[GridFrame, gtsam.Pose2] | None = None
+    """The frame the final map is exported in and its pose in the estimate frame (set by the
+    experiment: the world's lattice through the start pose), so that the completion check
+    looks at the very map that is written; None: a frame around the arrivals."""
+
+    def __init__(self) -> None:
+        self.tried_xy: list[tuple[float, float]] = []
+        """Places (estimate frame) set out for to see a frontier the completion check found."""
+        self.dropped: dict[str, int] = {}
+        """Frontier segments (or goals) left without a target, counted by reason."""
+        self.retired: dict[str, int] = {}
+        """Targets given up, counted by reason."""
+        self.events: list[str] = []
+        """What this arrival dropped or gave up, and why (drained by observers per step)."""
+
+    def count_drop(self, reason: str, n: int = 1) -> None:
+        """Count ``n`` frontier segments dropped for ``reason`` (result.json, Rerun events)."""
+        if n > 0:
+            self.dropped[reason] = self.dropped.get(reason, 0) + n
+            self.events.append(f"dropped {n} segment(s): {reason}")
+
+    def count_retired(self, reason: str, node: int | None = None) -> None:
+        """Count one target given up for ``reason``."""
+        self.retired[reason] = self.retired.get(reason, 0) + 1
+        what = f"node {node}" if node is not None else "goal"
+        self.events.append(f"retired {what}: {reason}")
+
+    def check_frame(self) -> tuple[GridFrame, gtsam.Pose2]:
+        """The frame the completion check renders the whole map in: :attr:`export_frame` grown
+        by a sensor range on every side (the same lattice), so that no free cell the strategy
+        knows past the export's edge is cut off into a frontier; else a frame around the
+        arrivals."""
+        if self.export_frame is not None:
+            frame, pose = self.export_frame
+            pad = math.ceil((self.cfg.sensor.max_range_m + 1.0) / frame.resolution)
+            grown = GridFrame(
+                frame.resolution,
+                (
+                    frame.origin[0] - pad * frame.resolution,
+                    frame.origin[1] - pad * frame.resolution,
+                ),
+                (frame.shape[0] + 2 * pad, frame.shape[1] + 2 * pad),
+            )
+            return grown, pose
+        res = float(self.cfg.grid.resolution_m or 0.1)
+        xy = np.array([[p.x(), p.y()] for p in self.arrival_estimates()]).reshape(-1, 2)
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        half = float(np.max(hi - lo)) / 2 + self.cfg.sensor.max_range_m + 1.0
+        frame = GridFrame.around((float(lo[0] + hi[0]) / 2, float(lo[1] + hi[1]) / 2), half, res)
+        return frame, gtsam.Pose2()
+
+    def remaining_frontier(self) -> FrontierCheck:
+        """The completion check (:mod:`explore_slam.completion`) on the whole estimated map,
+        from the robot's estimate; places scanned from and :attr:`tried_xy` are used up."""
+        frame, frame_pose = self.check_frame()
+        tri = self.final_map(frame, frame_pose).tristate()
+        inv = frame_pose.inverse()
+        here = inv.compose(self.estimate())
+        robot_rc = frame.xy_to_cell(np.array([[here.x(), here.y()]]))[0]
+        used = [(p.x(), p.y()) for p in self.arrival_estimates()] + self.tried_xy
+        used_xy = np.array([inv.transformFrom(gtsam.Point2(*p)) for p in used]).reshape(-1, 2)
+        comp = check_completion(
+            tri,
+            frame.resolution,
+            (int(robot_rc[0]), int(robot_rc[1])),
+            self.cfg.motion.robot_radius_m,
+            self.cfg.navigation,
+            self.cfg.frontier,
+            used_rc=frame.xy_to_cell(used_xy),
+            rescan_radius_m=self.cfg.explorer.rescan_radius_m,
+        )
+        return FrontierCheck(comp, frame, frame_pose, tri, (int(robot_rc[0]), int(robot_rc[1])))
+
+    def onward(self, here: gtsam.Pose2) -> Onward | None:
+        """Where to go on when the strategy's own rules say it is done: the nearest group the
+        completion check finds left with an approach not yet used, and the path to it on the
+        check's map (most cautious mask first). Each approach offered is used up at once, so
+        the same place is never set out for twice and a run ends after finitely many of
+        these. None when nothing is left to go to."""
+        check = self.remaining_frontier()
+        for g in check.completion.open:
+            assert g.approach is not None
+            gx, gy = map(float, check.to_estimate(np.array([g.approach]))[0])
+            self.tried_xy.append((gx, gy))
+            found = path_on_safest(
+                check.tristate,
+                check.frame.resolution,
+                check.robot_rc,
+                g.approach,
+                self.cfg.motion.robot_radius_m,
+                self.cfg.navigation,
+            )
+            if found is None:
+                self.count_drop("completion check: no path to its approach")
+                continue
+            way, length_cells = found
+            pts = check.to_estimate(way)
+            pts[0] = (here.x(), here.y())
+            self.events.append(
+                f"completion check: {check.completion.remaining_cells} reachable frontier "
+                f"cells left; going on to a group of {len(g.cells)}"
+            )
+            return Onward(check, g, pts, length_cells * check.frame.resolution)
+        return None
 
     @property
     def wants_trail(self) -> bool:

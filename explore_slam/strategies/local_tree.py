@@ -34,6 +34,7 @@ import gtsam
 import numpy as np
 
 from explore_slam.atlas import Atlas
+from explore_slam.completion import safe_masks
 from explore_slam.config import RunConfig, SlamConfig
 from explore_slam.frontier import (
     FrontierResult,
@@ -60,6 +61,7 @@ from explore_slam.strategies.base import (
     DONE,
     DOWN,
     UP,
+    VIA,
     Arrival,
     Decision,
     Strategy,
@@ -86,7 +88,7 @@ _SEEN_RANGE = 0.8
 _REFRESH_M = 1e-3
 _REFRESH_RAD = 1e-4
 #: Retirement reasons of children no path led to (from the parent, or later).
-_UNREACHABLE = ("unreachable from its parent", "unreachable")
+_UNREACHABLE = ("unreachable from its parent", "unreachable", "no route to its parent")
 
 
 @dataclass
@@ -124,6 +126,7 @@ class LocalTreeStrategy(Strategy):
     def __init__(self, config: RunConfig, rng: np.random.Generator | None = None):
         if config.grid.resolution_m is None:
             raise ValueError("grid.resolution_m must be resolved before the strategy starts")
+        super().__init__()
         self.cfg = config
         self.res = float(config.grid.resolution_m)
         self.rng = rng or np.random.default_rng(config.seed)
@@ -137,6 +140,8 @@ class LocalTreeStrategy(Strategy):
         self.key_node: list[int] = []
         self._odometry: list[gtsam.Pose2] = []
         self._pending: Decision | None = None
+        self._continued: set[int] = set()
+        """Children the completion check registered (their goal is its approach, exactly)."""
         self._legs: dict[int, np.ndarray] = {}
         """Down-leg waypoints per child, in its parent's frame, to retrace if planning fails."""
         self.last_frontiers: FrontierResult | None = None
@@ -357,10 +362,15 @@ class LocalTreeStrategy(Strategy):
         merged = self.atlas.render_maps(maps, self._grid_frame(node), big)
         robot_xy = _apply(grid_pose.inverse(), (0.0, 0.0))
         if fcfg.cross_check == "paper":
-            return detect_frontiers(grid, robot_xy, fcfg, merged=merged)
+            found = detect_frontiers(grid, robot_xy, fcfg, merged=merged)
+            self.count_drop(
+                "fewer cells than frontier.min_segment_cells", found.n_dropped_small_segments
+            )
+            return found
         near = cv2.dilate(grid.free_mask().astype(np.uint8), np.ones((5, 5), np.uint8))
         cells = frontier_cells(merged, fcfg)[pad:-pad, pad:-pad] & near.astype(bool)
         segments, n_small, n_small_cells = segment_frontiers(cells, grid.frame, robot_xy, fcfg)
+        self.count_drop("fewer cells than frontier.min_segment_cells", n_small)
         mask = np.zeros(grid.shape, dtype=bool)
         for seg in segments:
             mask[seg.cells[:, 0], seg.cells[:, 1]] = True
@@ -423,9 +433,11 @@ class LocalTreeStrategy(Strategy):
         if not segments:
             return segments
         taken = self._taken_mask(node, maps, self.atlas.grids[node].frame)
-        return [
+        kept = [
             s for s in segments if taken[s.cells[:, 0], s.cells[:, 1]].mean() < _OVERLAP_FRACTION
         ]
+        self.count_drop("the frontier of an unvisited child already", len(segments) - len(kept))
+        return kept
 
     def _register_children(self, node: int, info: Arrival, revisit: bool = False) -> None:
         """Register one child per frontier segment, with its predicted edge Edge-.
@@ -453,18 +465,18 @@ class LocalTreeStrategy(Strategy):
         # thin strips a scan sees through a door at a slant are not resampled away.
         robot_g = _apply(grid_pose.inverse(), (0.0, 0.0))
         window = self._window(self._grid_frame(node), robot_g, maps)
-        paths = plan_many(
+        paths = self._plan_many(
             window,
             robot_g,
             [s.representative_xy for s in segments],
-            self.cfg.motion.robot_radius_m,
-            self.cfg.navigation,
-            regions_xy=[grid.frame.cell_to_xy(s.cells) for s in segments],
+            [grid.frame.cell_to_xy(s.cells) for s in segments],
         )
         todo: Sequence[tuple[Segment, tuple[float, float], Path | None]]
         todo = list(zip(segments, goals, paths, strict=True))
         if neighbours:
             todo = self._worth_a_visit(node, maps, window, todo, info)
+        else:
+            todo = self._not_stood_at(node, maps, todo)
         for seg, goal, path in todo:
             x, y = goal
             cells_xy = np.array(
@@ -475,12 +487,35 @@ class LocalTreeStrategy(Strategy):
             child = self.tree.add_child(node, edge, frontier_xy=cells_xy)
             info.n_new_children += 1
             if path is None:
-                self.tree.retire(child.id, "unreachable from its parent")
-                info.n_retired += 1
+                self._retire(child.id, "unreachable from its parent", info)
             else:
                 self._legs[child.id] = np.array(
                     [_apply(grid_pose, p) for p in path.waypoints_xy]
                 ).reshape(-1, 2)
+
+    def _not_stood_at(
+        self,
+        node: int,
+        maps: set[int],
+        todo: Sequence[tuple[Segment, tuple[float, float], Path | None]],
+    ) -> list[tuple[Segment, tuple[float, float], Path | None]]:
+        """``paper`` mode's one rule beyond Sec. 3.1: a segment whose path ends where a node
+        of the merged maps already stood is not registered. The robot scanned from there and
+        the frontier stayed (behind a door it cannot pass, say); registering it again would
+        send the robot back and forth without end."""
+        places = self._visited_places(node, maps)
+        if not len(places):
+            return list(todo)
+        est_grid = self._grid_frame(node)
+        kept = []
+        for seg, goal, path in todo:
+            if path is not None:
+                end = _apply(est_grid, path.waypoints_xy[-1])
+                if np.hypot(*(places - end).T).min() < _SAME_PLACE_M:
+                    self.count_drop("its goal is where a node already stood")
+                    continue
+            kept.append((seg, goal, path))
+        return kept
 
     def _worth_a_visit(
         self,
@@ -512,10 +547,12 @@ class LocalTreeStrategy(Strategy):
             ((s, g, p) for s, g, p in todo if p is not None), key=lambda t: (t[2].length_m, t[1])
         )
         extra["n_unreachable"] = extra.get("n_unreachable", 0) + len(todo) - len(ranked)
+        self.count_drop("no path to it", len(todo) - len(ranked))
         for seg, goal, path in ranked:
             end = _apply(est_grid, path.waypoints_xy[-1])
             if len(places) and np.hypot(*(places - end).T).min() < _SAME_PLACE_M:
                 extra["n_seen_from_there"] = extra.get("n_seen_from_there", 0) + 1
+                self.count_drop("its goal is where a node already stood")
                 continue
             cells = window.frame.xy_to_cell(grid.frame.cell_to_xy(seg.cells))
             if any(
@@ -523,6 +560,7 @@ class LocalTreeStrategy(Strategy):
                 for k in kept
             ):
                 extra["n_seen_from_sibling"] = extra.get("n_seen_from_sibling", 0) + 1
+                self.count_drop("in view of a nearer sibling's goal")
                 continue
             kept.append((seg, goal, path))
         return kept
@@ -755,8 +793,15 @@ class LocalTreeStrategy(Strategy):
         info.loop = text
         info.loop_score = match.score
         info.merged = True
+        # Only the loop's nodes near the robot are looked at now; a node farther away is looked
+        # at when the robot next arrives there (:meth:`_decide`), so the work of a step stays
+        # bounded however long the loop sequence is.
+        here = self.estimate()
+        reach = 2.0 * self.cfg.sensor.max_range_m
         for n in sequence:
-            info.n_retired += self._revalidate(n)
+            p = self.node_estimate(n)
+            if math.hypot(p.x() - here.x(), p.y() - here.y()) <= reach:
+                info.n_retired += self._revalidate(n)
 
     def _refresh(self) -> None:
         """Bring the map DB's node poses up to the pose graph's, for the nodes that moved.
@@ -814,11 +859,21 @@ class LocalTreeStrategy(Strategy):
                 continue
             still = int(mask[rc[inside, 0], rc[inside, 1]].sum())
             if still < self.cfg.frontier.min_segment_cells:
-                self.tree.retire(child.id, "frontier known after a merge")
+                self._retire(child.id, "frontier known after a merge")
                 retired += 1
         return retired
 
     def _decide(self, info: Arrival, scan: Scan | None = None) -> Decision:
+        """The modified DFS (Sec. 4.1): down to the nearest reachable unvisited child by Edge-
+        distance, else up to the parent while an ancestor still has an unvisited child.
+
+        Beyond the paper, so that the run ends only when the map is explored: with no
+        unvisited child left on the way up, the robot goes, visited node by visited node
+        (A* over Edge+), to the parent of the nearest unvisited node elsewhere in the tree;
+        and when the whole tree is exhausted, the completion check looks at the assembled
+        map once and registers the nearest reachable frontier it finds as a child of the
+        visited node nearest to it (:meth:`_continue`). Done when nothing is left.
+        """
         node = self.current
         assert node is not None
         info.n_retired += self._revalidate(node)
@@ -826,62 +881,145 @@ class LocalTreeStrategy(Strategy):
         grid_est = self._grid_frame(node)
         grid_pose = self.atlas.grid_poses[node]
         robot_local = grid_est.between(here)
+        window = self._planning_window(node, grid_est, robot_local, scan)
+        to_grid = grid_pose.inverse().matrix()
+        start = (robot_local.x(), robot_local.y())
+        while True:
+            children = sorted(
+                self.tree.unvisited_children(node),
+                key=lambda c: (c.edge_minus.distance_m if c.edge_minus else math.inf, c.id),
+            )
+            for child in children:
+                assert child.edge_minus is not None
+                goal = grid_pose.transformTo(child.edge_minus.pose.translation())
+                region = None
+                if child.frontier_xy is not None:
+                    region = child.frontier_xy @ to_grid[:2, :2].T + to_grid[:2, 2]
+                exact = child.id in self._continued
+                path = self._plan(
+                    window, start, (float(goal[0]), float(goal[1])), region, exact=exact
+                )
+                if path is None:
+                    self._retire(child.id, "unreachable", info)
+                    continue
+                return self._go(DOWN, child.id, path, grid_est, here)
+            parent = self.tree.nodes[node].parent
+            if parent is not None and self._pending_above(node):
+                return self._up(node, parent, window, start, grid_est, here)
+            target = self._nearest_unvisited(here)
+            if target is None:
+                onward = self._continue(info, here)
+                if onward is not None:
+                    return onward
+                return Decision(DONE, departure=here, reason="no frontier left")
+            t_parent = self.tree.nodes[target].parent
+            assert t_parent is not None
+            if t_parent == node:
+                continue  # a child of this node: the DFS rule takes it
+            seq = self.tree.shortest_sequence(node, t_parent, _Positions(self))
+            if seq is not None and len(seq) >= 2:
+                hop = seq[1]
+                hop_local = grid_est.between(self.node_estimate(hop))
+                path = self._plan(window, start, (hop_local.x(), hop_local.y()))
+                if path is not None:
+                    return self._go(VIA, hop, path, grid_est, here)
+                if hop == parent:
+                    return self._up(node, parent, window, start, grid_est, here)
+            self._retire(target, "no route to its parent", info)
+
+    def _planning_window(
+        self, node: int, grid_est: gtsam.Pose2, robot_local: gtsam.Pose2, scan: Scan | None
+    ) -> OccupancyGrid:
+        """The merged maps around the robot in ``node``'s grid frame, with the arrival scan.
+
+        The arrival scan, placed at the robot's estimate, goes into the planning window too:
+        obstacles right around the robot are then where its sensor sees them, even when the
+        estimate is off against the maps (after a contact, say).
+        """
         maps = self._cross_check_maps(node)
         parent = self.tree.nodes[node].parent
         if parent is not None:
             maps.add(self.atlas.node_map[parent])
         window = self._window(grid_est, (robot_local.x(), robot_local.y()), maps)
         if scan is not None:
-            # The arrival scan, placed at the robot's estimate, goes into the planning window
-            # too: obstacles right around the robot are then where its sensor sees them, even
-            # when the estimate is off against the maps (after a contact, say).
             now = OccupancyGrid.empty(window.frame, self.cfg.grid)
             integrate(now, robot_local, scan, self.cfg.grid)
             window.logodds[now.occupied_mask()] = self.cfg.grid.l_max
             unknown = ~window.known_mask()
             window.logodds[unknown] += now.logodds[unknown]
         self.last_window, self.last_window_pose = window, grid_est
-        to_grid = grid_pose.inverse().matrix()
-        start = (robot_local.x(), robot_local.y())
-        children = sorted(
-            self.tree.unvisited_children(node),
-            key=lambda c: (c.edge_minus.distance_m if c.edge_minus else math.inf, c.id),
-        )
-        for child in children:
-            assert child.edge_minus is not None
-            goal = grid_pose.transformTo(child.edge_minus.pose.translation())
+        return window
+
+    def _plan(
+        self,
+        window: OccupancyGrid,
+        start: tuple[float, float],
+        goal: tuple[float, float],
+        region: np.ndarray | None = None,
+        exact: bool = False,
+    ) -> Path | None:
+        """:func:`~explore_slam.navigation.plan` on the most cautious mask that reaches the goal
+        (:func:`~explore_slam.completion.safe_masks`: the disc off unknown cells with the
+        clearance margin, then without the margin, then wherever the disc fits).
+
+        ``exact``: the goal itself (within a cell and a half) or nothing, as for the approach
+        the completion check chose (elsewhere within the tolerance may see nothing new)."""
+        radius = self.cfg.motion.robot_radius_m
+        nav = self.cfg.navigation
+        if exact:
+            near = 1.5 * self.res
+            nav = nav.model_copy(
+                update={"goal_tolerance_m": near, "fallback_goal_tolerance_m": near}
+            )
             region = None
-            if child.frontier_xy is not None:
-                region = child.frontier_xy @ to_grid[:2, :2].T + to_grid[:2, 2]
-            path = plan(
+        for _, mask in safe_masks(window.tristate(), self.res, radius, nav):
+            path = plan(window, start, goal, radius, nav, traversable=mask, region_xy=region)
+            if path is not None:
+                return path
+        return None
+
+    def _plan_many(
+        self,
+        window: OccupancyGrid,
+        start: tuple[float, float],
+        goals: list[tuple[float, float]],
+        regions: list[np.ndarray | None],
+    ) -> list[Path | None]:
+        """:meth:`_plan` to each goal from one start: each on the most cautious mask that
+        reaches it, one field per mask."""
+        radius = self.cfg.motion.robot_radius_m
+        out: list[Path | None] = [None] * len(goals)
+        for _, mask in safe_masks(window.tristate(), self.res, radius, self.cfg.navigation):
+            todo = [i for i, p in enumerate(out) if p is None]
+            if not todo:
+                break
+            found = plan_many(
                 window,
                 start,
-                (float(goal[0]), float(goal[1])),
-                self.cfg.motion.robot_radius_m,
+                [goals[i] for i in todo],
+                radius,
                 self.cfg.navigation,
-                region_xy=region,
+                regions_xy=[regions[i] for i in todo],
+                traversable=mask,
             )
-            if path is None:
-                self.tree.retire(child.id, "unreachable")
-                info.n_retired += 1
-                continue
-            return self._go(DOWN, child.id, path, grid_est, here)
-        if parent is None:
-            reason = "no unvisited node left"
-            if self.tree.any_unvisited():
-                reason = "root explored; unvisited nodes left elsewhere"
-            return Decision(DONE, departure=here, reason=reason)
+            for i, path in zip(todo, found, strict=True):
+                out[i] = path
+        return out
+
+    def _up(
+        self,
+        node: int,
+        parent: int,
+        window: OccupancyGrid,
+        start: tuple[float, float],
+        grid_est: gtsam.Pose2,
+        here: gtsam.Pose2,
+    ) -> Decision:
+        """Up to the parent: the shortest path in the window, else the leg down retraced."""
         parent_local = grid_est.between(self.node_estimate(parent))
-        path = plan(
-            window,
-            start,
-            (parent_local.x(), parent_local.y()),
-            self.cfg.motion.robot_radius_m,
-            self.cfg.navigation,
-        )
+        path = self._plan(window, start, (parent_local.x(), parent_local.y()))
         if path is not None:
             return self._go(UP, parent, path, grid_est, here)
-        # Retrace the leg that brought the robot here, backwards.
         leg = self._legs.get(node)
         parent_est = self.node_estimate(parent)
         if leg is not None and len(leg) >= 2:
@@ -899,6 +1037,60 @@ class LocalTreeStrategy(Strategy):
             path_length_m=length,
             reason="retraced",
         )
+
+    def _pending_above(self, node: int) -> bool:
+        """Whether an ancestor of ``node`` still has an unvisited child (the DFS goes up)."""
+        return any(self.tree.unvisited_children(a) for a in self.tree.ancestors(node))
+
+    def _nearest_unvisited(self, here: gtsam.Pose2) -> int | None:
+        """The unvisited node whose target lies nearest to the robot (then the lowest id)."""
+        best: tuple[float, int] | None = None
+        for n in self.tree:
+            if n.state is not NodeState.UNVISITED:
+                continue
+            x, y = self.node_position(n.id)
+            key = (math.hypot(x - here.x(), y - here.y()), n.id)
+            if best is None or key < best:
+                best = key
+        return None if best is None else best[1]
+
+    def _continue(self, info: Arrival, here: gtsam.Pose2) -> Decision | None:
+        """The tree is exhausted: the nearest frontier the completion check finds left in the
+        assembled map (:meth:`Strategy.onward`) becomes a child of the visited node nearest
+        to its approach, and the robot goes down to it on the path the check's map gives.
+        None when nothing is left."""
+        onward = self.onward(here)
+        if onward is None:
+            return None
+        gx, gy = onward.goal_xy
+        d = np.hypot(self._placed[:, 0] - gx, self._placed[:, 1] - gy)
+        at = self._placed_nodes[int(np.argmin(d))]
+        at_est = self.node_estimate(at)
+        rel = at_est.transformTo(gtsam.Point2(gx, gy))
+        local = np.array([at_est.transformTo(gtsam.Point2(*p)) for p in onward.frontier_xy()])
+        edge = PredictedEdge(
+            gtsam.Pose2(float(rel[0]), float(rel[1]), math.atan2(rel[1], rel[0])),
+            float(np.hypot(rel[0], rel[1])),
+        )
+        child = self.tree.add_child(at, edge, frontier_xy=local.reshape(-1, 2))
+        self._continued.add(child.id)
+        info.n_new_children += 1
+        self.events.append(f"node {child.id} registered at node {at} by the completion check")
+        return Decision(
+            DOWN,
+            waypoints=onward.waypoints,
+            departure=here,
+            target=child.id,
+            goal_xy=(gx, gy),
+            path_length_m=onward.length_m,
+            reason="completion check",
+        )
+
+    def _retire(self, node: int, reason: str, info: Arrival | None = None) -> None:
+        self.tree.retire(node, reason)
+        self.count_retired(reason, node)
+        if info is not None:
+            info.n_retired += 1
 
     def _go(
         self, kind: str, target: int, path: Path, frame: gtsam.Pose2, here: gtsam.Pose2

@@ -268,6 +268,7 @@ class ShortestFrontierStrategy(Strategy):
     def __init__(self, config: RunConfig):
         if config.grid.resolution_m is None:
             raise ValueError("grid.resolution_m must be resolved before the strategy starts")
+        super().__init__()
         self.cfg = config
         self.res = float(config.grid.resolution_m)
         half = config.sensor.max_range_m + _GROW_MARGIN_M
@@ -464,6 +465,23 @@ class ShortestFrontierStrategy(Strategy):
             tight = nav.model_copy(update={"clearance_margin_m": 0.0})
             yield "no margin", traversable_mask(tri, self.res, radius, tight)
 
+    def _onward(self, info: Arrival, here: gtsam.Pose2, reason: str) -> Decision:
+        """No goal by the baseline's own search: the completion check's nearest frontier left,
+        if any (:meth:`Strategy.onward`), else done."""
+        onward = self.onward(here)
+        if onward is None:
+            return Decision(DONE, departure=here, reason=reason)
+        self._goals_xy.append(onward.goal_xy)
+        info.extra["tier"] = "completion check"
+        return Decision(
+            GOAL,
+            waypoints=onward.waypoints,
+            departure=here,
+            goal_xy=onward.goal_xy,
+            path_length_m=onward.length_m,
+            reason="completion check",
+        )
+
     def _decide(self, info: Arrival) -> Decision:
         grid = self.map
         frame = grid.frame
@@ -478,7 +496,7 @@ class ShortestFrontierStrategy(Strategy):
         ]
         self.last_field, self.last_offset, self.last_choice = None, (0, 0), None
         if not reps:
-            return Decision(DONE, departure=here, reason="no frontier left")
+            return self._onward(info, here, "no frontier left")
 
         # Plan over the bounding box of the known cells (plus a ring of unknown ones): every
         # free cell lies inside it, and unknown beyond it changes no mask, so the result is
@@ -502,7 +520,7 @@ class ShortestFrontierStrategy(Strategy):
                 found = (tier, nav_mask, field, choice)
                 break
         if found is None:
-            return Decision(DONE, departure=here, reason="no reachable frontier left")
+            return self._onward(info, here, "no reachable frontier left")
         tier, mask_nav, dist, best = found
         if tier != "known space":
             log.debug("no frontier reachable through known space; planned on '%s'", tier)

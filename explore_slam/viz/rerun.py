@@ -518,8 +518,13 @@ class RerunObserver(Observer):
         self._event(
             f"finished: {outcome.status} ({outcome.reason}) after {len(outcome.steps)} steps, "
             f"{outcome.travel_m:.1f} m, {strategy.n_nodes} nodes, "
-            f"{strategy.n_loop_closures} loop closures"
+            f"{strategy.n_loop_closures} loop closures, "
+            f"{outcome.remaining_frontier_cells} reachable frontier cells left"
         )
+        for what, counts in (("dropped segments", strategy.dropped), ("retired", strategy.retired)):
+            if counts:
+                parts = ", ".join(f"{n} {why}" for why, n in sorted(counts.items()))
+                self._event(f"{what}: {parts}")
         self._flush_events()
 
     # ------------------------------------------------------------ static
@@ -985,6 +990,8 @@ class RerunObserver(Observer):
             self._event(f"step {k}: goal reached, {a.n_segments} frontier groups")
         if not a.loop and not math.isnan(a.loop_score):
             self._event(f"step {k}: scan match rejected (score {a.loop_score:.2f})", "WARN")
+        for text in strategy.events:  # what the arrival dropped, gave up or went on to, and why
+            self._event(f"step {k}: {text}")
         if d.kind == DONE:
             self._event(f"step {k}: done: {d.reason}")
         else:
