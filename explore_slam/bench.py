@@ -284,9 +284,9 @@ def scaling_benchmark(
     scaling_config(cases[0])  # a bad --set fails here, before any process starts
     notify = on_progress or (lambda kind, payload: None)
     records: list[dict[str, Any]] = []
-    from explore_slam.sweep import _mp_context
+    from explore_slam.processes import mp_context
 
-    ctx = _mp_context()
+    ctx = mp_context()
     with ctx.Manager() as manager:
         queue = manager.Queue()
         # One fresh worker per case, so each case's peak memory is its own.

@@ -49,6 +49,7 @@ import yaml
 
 from explore_slam.errors import ConfigError, RunFolderError, WorldError
 from explore_slam.files import atomic_write
+from explore_slam.processes import mp_context
 
 log = logging.getLogger(__name__)
 
@@ -727,27 +728,14 @@ def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _mp_context() -> Any:
-    """``forkserver`` with the experiment modules preloaded (workers start with gtsam, numba
-    and cv2 imported, and no fork of a process that has threads, such as a progress bar's
-    or a Jupyter kernel's); ``spawn`` where there is no forkserver."""
-    import multiprocessing
-
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["explore_slam.experiment", "explore_slam.sweep"])
-        return ctx
-    return multiprocessing.get_context("spawn")
-
-
 class _LocalEngine:
-    """``ProcessPoolExecutor`` of ``jobs`` workers (see :func:`_mp_context`)."""
+    """``ProcessPoolExecutor`` of ``jobs`` workers (see :func:`.processes.mp_context`)."""
 
     def __init__(self, jobs: int):
         from concurrent.futures import ProcessPoolExecutor
 
         self.jobs = jobs
-        ctx = _mp_context()
+        ctx = mp_context()
         self._make = lambda: ProcessPoolExecutor(
             max_workers=jobs, mp_context=ctx, initializer=_worker_init
         )
