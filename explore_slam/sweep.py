@@ -47,7 +47,7 @@ from typing import Any, Literal
 
 import yaml
 
-from explore_slam.errors import ConfigError, RunFolderError, WorldError
+from explore_slam.errors import ConfigError, RunFolderError
 from explore_slam.files import atomic_write
 from explore_slam.processes import mp_context
 
@@ -216,29 +216,24 @@ class SweepEvent:
 
 # ------------------------------------------------------------------- worlds
 def _load_world(name: str) -> Any:
-    """A shipped world, a map_server YAML, or a procedural spec like ``campus:x4``."""
+    """A shipped world, a map_server YAML, a procedural spec like ``campus:x4`` or a
+    HouseExpo plan (:func:`explore_slam.world.load_world`)."""
     from explore_slam.world import load_world
 
-    try:
-        return load_world(name)
-    except WorldError:
-        if ":" not in name and not _is_procedural(name):
-            raise
-    from explore_slam.worldgen import procedural_world
-
-    return procedural_world(name)
-
-
-def _is_procedural(name: str) -> bool:
-    from explore_slam.worldgen import PROCEDURAL
-
-    return name.split(":", 1)[0].strip().lower() in PROCEDURAL and not Path(name).exists()
+    return load_world(name)
 
 
 def world_slug(name: str) -> str:
-    """Folder name of a world: its name, a YAML path's stem, ``campus:x4`` -> ``campus_x4``."""
+    """Folder name of a world: its name, a YAML path's stem, ``campus:x4`` -> ``campus_x4``,
+    ``houseexpo:plans/abc.json:res=0.05`` -> ``houseexpo_abc_res_0.05``."""
     p = Path(name)
-    base = p.stem if p.suffix.lower() in (".yaml", ".yml") else name
+    if name.strip().lower().startswith("houseexpo:"):
+        from explore_slam.houseexpo import parse_spec
+
+        file, options = parse_spec(name)
+        base = "_".join(["houseexpo", file.stem, *(f"{k}_{v:g}" for k, v in options.items())])
+    else:
+        base = p.stem if p.suffix.lower() in (".yaml", ".yml") else name
     return re.sub(r"[^A-Za-z0-9._-]+", "_", base).strip("_") or "world"
 
 

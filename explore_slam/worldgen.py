@@ -41,7 +41,7 @@ import numpy as np
 from scipy import ndimage
 
 from explore_slam.errors import WorldError
-from explore_slam.world import World, save_world, worlds_dir
+from explore_slam.ground_truth import World, save_world, worlds_dir
 
 log = logging.getLogger(__name__)
 
