@@ -126,7 +126,12 @@ def _setup_logging(verbose: bool) -> None:
 @app.command()
 def run(
     world: Annotated[
-        str | None, typer.Option("--world", "-w", help="Shipped world name or map_server YAML.")
+        str | None,
+        typer.Option(
+            "--world",
+            "-w",
+            help="Shipped world name, map_server YAML, procedural spec or houseexpo:FILE.json.",
+        ),
     ] = None,
     start: Annotated[
         int | None, typer.Option("--start", "-s", help="Start index in the world, from 1.")
@@ -345,7 +350,13 @@ def config_dump(config: ConfigOpt = None, sets: SetOpt = None) -> None:
 @app.command()
 def sweep(
     world: Annotated[
-        str, typer.Option("--world", "-w", help="Worlds, comma-separated (names or YAML paths).")
+        str,
+        typer.Option(
+            "--world",
+            "-w",
+            help="Worlds, comma-separated: names, YAML paths, specs (rooms:seed=3, "
+            "houseexpo:FILE.json) or folders (every world YAML in them, sorted by name).",
+        ),
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Sweep folder to write.")],
     starts: Annotated[

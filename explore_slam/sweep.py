@@ -110,7 +110,9 @@ class SweepSpec:
 
     ``starts`` is ``"all"`` (every start of each world) or start indices counting from 1
     (the paper's numbering); ``config_data`` is the nested override dict (``--config`` file
-    and ``--set`` already applied, see :func:`spec_config_data`).
+    and ``--set`` already applied, see :func:`spec_config_data`). A folder among ``worlds``
+    stands for every world YAML in it, sorted by name
+    (:func:`explore_slam.world.expand_worlds`; ``sweep.yaml`` lists the files).
     """
 
     worlds: list[str]
@@ -124,6 +126,11 @@ class SweepSpec:
     engine: Engine = "local"
     scheduler: str | None = None
     overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        from explore_slam.world import expand_worlds
+
+        self.worlds = expand_worlds(self.worlds)
 
     def identity(self) -> dict[str, Any]:
         """The part stored in ``sweep.yaml``; two specs with equal identities are one sweep."""

@@ -3,7 +3,8 @@
 A world is given as a shipped world's name (``worlds/``), a path to a map_server YAML, a
 procedural spec (``rooms:seed=3:w=20:h=15``, ``campus:x16``; see
 :mod:`explore_slam.worldgen`) or a HouseExpo plan (``houseexpo:FILE.json``, optionally
-``:res=0.05``; see :mod:`explore_slam.houseexpo`).
+``:res=0.05``; see :mod:`explore_slam.houseexpo`). Where a verb takes several worlds,
+:func:`expand_worlds` turns a folder into every world YAML in it.
 
 This module is the top of the world layer: it dispatches to the sources of worlds, which
 build on :mod:`explore_slam.ground_truth` (the :class:`World` type and map_server files,
@@ -12,6 +13,7 @@ re-exported here).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from explore_slam.errors import WorldError
@@ -28,6 +30,7 @@ from explore_slam.worldgen import PROCEDURAL, procedural_world
 
 __all__ = [
     "World",
+    "expand_worlds",
     "load_world",
     "map_server_meta",
     "resolve_world_path",
@@ -88,3 +91,26 @@ def load_world(world: str | Path) -> World:
     if _is_procedural(world):
         return procedural_world(str(world))
     return read_world_yaml(resolve_world_path(world))
+
+
+def expand_worlds(names: Sequence[str]) -> list[str]:
+    """World names with each folder replaced by the world YAMLs in it, sorted by file name;
+    everything else (names, paths, specs) kept as given, order kept, duplicates dropped.
+
+    Raises :class:`WorldError` for a folder that holds no world YAML.
+    """
+    out: list[str] = []
+    for name in names:
+        p = Path(name)
+        if is_houseexpo_spec(name) or not p.is_dir():
+            items = [name]
+        else:
+            files = sorted(
+                (f for f in p.iterdir() if f.is_file() and f.suffix.lower() in _YAML_SUFFIXES),
+                key=lambda f: f.name,
+            )
+            if not files:
+                raise WorldError(f"world folder {p} holds no world YAML (*.yaml)")
+            items = [str(f) for f in files]
+        out.extend(i for i in items if i not in out)
+    return out

@@ -332,3 +332,53 @@ def test_scaling_budgets_and_median_ratios() -> None:
         ("sf", 4),
     ]
     assert [r["median_ratio"] for r in out] == pytest.approx([1.0, 1.5, 1.0, 5.0])
+
+
+# ------------------------------------------------------------- folders of worlds
+def _tiny_copy(folder: Path, name: str) -> Path:
+    """The shipped tiny world as ``folder/name.yaml`` (its image beside it)."""
+    from explore_slam.world import worlds_dir
+
+    folder.mkdir(parents=True, exist_ok=True)
+    meta = yaml.safe_load((worlds_dir() / "tiny.yaml").read_text())
+    image = folder / f"{name}.pgm"
+    image.write_bytes((worlds_dir() / meta["image"]).read_bytes())
+    meta["image"] = image.name
+    path = folder / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(meta))
+    return path
+
+
+def test_a_folder_stands_for_its_world_yamls(tmp_path: Path) -> None:
+    from explore_slam.errors import WorldError
+
+    d = tmp_path / "worlds"
+    b, a = _tiny_copy(d, "b_tiny"), _tiny_copy(d, "a_tiny")
+    (d / "notes.txt").write_text("not a world")
+    spec = _spec(tmp_path / "sw", worlds=["corridor", str(d), "rooms:seed=1", str(a)])
+    assert spec.worlds == ["corridor", str(a), str(b), "rooms:seed=1"]
+    assert spec.identity()["worlds"] == spec.worlds
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "x.json").write_text("{}")
+    for folder in (empty, tmp_path / "other"):
+        with pytest.raises(WorldError, match="holds no world YAML") as info:
+            _spec(tmp_path / "sw", worlds=["tiny", str(folder)])
+        assert "\n" not in str(info.value)
+
+
+def test_cli_refuses_an_empty_world_folder_with_one_line(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    p = subprocess.run(
+        [*CLI, "sweep", "--world", f"tiny,{tmp_path / 'empty'}", "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        timeout=120,
+        check=False,
+    )
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "no world YAML" in lines[0]
+    assert not (tmp_path / "o").exists()
