@@ -4,7 +4,8 @@
 ``OUT/runs/<world>/<planner>/start<k>/seed<s>`` (written by
 :func:`~explore_slam.experiment.write_run_folder`, ``result.json`` last), then writes
 ``OUT/results.csv`` (one row per run, every scalar of ``result.json`` flattened) and
-``OUT/summary.md`` (the paper's Tables 2 and 3 per world, seeds averaged).
+``OUT/summary.md`` (the paper's Tables 2 and 3 per world, seeds averaged, and per planner
+the complete share and coverage spread over every run).
 
 Crash safety rests on one rule: a run folder counts as finished if and only if it holds a
 ``result.json`` that parses. A folder without one (a run killed half-way, or one that
@@ -589,6 +590,8 @@ _TABLE_ROWS: tuple[tuple[str, str, str, bool], ...] = (
 )
 #: Starts per table block; the paper's Table 2 shows 14 starts as two blocks of 7.
 _STARTS_PER_BLOCK = 7
+#: Coverage a run should reach; the summary counts the runs below it, per planner.
+COVERAGE_TARGET = 0.97
 
 
 def _mean(values: Sequence[Any]) -> float | None:
@@ -608,6 +611,38 @@ def _label(planner: str) -> str:
     return planner.upper()
 
 
+def _percentile(values: Sequence[float], q: float) -> float:
+    """The ``q``-th percentile of ``values`` (not empty), interpolated linearly between the
+    two nearest ranks as ``numpy.percentile`` does by default."""
+    v = sorted(values)
+    pos = (len(v) - 1) * q / 100.0
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(v) - 1)
+    return v[lo] + (v[hi] - v[lo]) * (pos - lo)
+
+
+def planner_totals(rows: Sequence[dict[str, Any]], planner: str) -> dict[str, Any]:
+    """Over every run of ``planner`` (failed ones included): ``runs``, ``complete_pct``
+    (percent with status ``complete``), coverage ``coverage_min`` / ``coverage_p5`` /
+    ``coverage_median`` over the runs that report a coverage (``None`` without any), and
+    ``below_target``, how many of those have coverage under :data:`COVERAGE_TARGET`."""
+    mine = [r for r in rows if r.get("planner") == planner]
+    cov = [
+        float(c)
+        for c in (r.get("coverage") for r in mine)
+        if isinstance(c, int | float) and not isinstance(c, bool) and math.isfinite(float(c))
+    ]
+    n_complete = sum(1 for r in mine if r.get("status") == "complete")
+    return {
+        "runs": len(mine),
+        "complete_pct": 100.0 * n_complete / len(mine) if mine else None,
+        "coverage_min": min(cov) if cov else None,
+        "coverage_p5": _percentile(cov, 5) if cov else None,
+        "coverage_median": _percentile(cov, 50) if cov else None,
+        "below_target": sum(1 for c in cov if c < COVERAGE_TARGET),
+    }
+
+
 def summary_markdown(
     rows: list[dict[str, Any]],
     tasks: Sequence[RunTask] | None = None,
@@ -615,8 +650,10 @@ def summary_markdown(
     title: str = "Sweep summary",
 ) -> str:
     """``summary.md``: per world, the paper's Table 2/3 layout (starts across, DFS beside SF,
-    seeds averaged), then per planner the means over every finished run, then status counts
-    and the sweep's wall time. Cells with no finished run show ``–``.
+    seeds averaged), then per planner the means over every finished run, then status counts;
+    then per planner over every run of the sweep (:func:`planner_totals`: complete %,
+    coverage min / p5 / median, runs below :data:`COVERAGE_TARGET`), and the sweep's wall
+    time. Cells with no finished run show ``–``.
 
     ``tasks`` (the planned runs) fix the layout and the run count; without them (e.g. from
     :func:`load_results` rows in a notebook) the rows' own worlds, starts and planners do.
@@ -695,6 +732,23 @@ def summary_markdown(
             status_cells.append(", ".join(f"{k} {v}" for k, v in sorted(counts.items())) or "–")
         lines.append("| " + " | ".join(status_cells) + " |")
         lines.append("")
+    lines.append("## Every run, per planner")
+    lines.append("")
+    lines.append(
+        "| Method | Runs | Complete % | Coverage min | p5 | median "
+        f"| Coverage < {COVERAGE_TARGET:g} |"
+    )
+    lines.append("|---|" + "|".join(["---:"] * 6) + "|")
+    for p in planners:
+        tot = planner_totals(rows, p)
+        lines.append(
+            f"| {_label(p)} | {tot['runs']} | {_fmt(tot['complete_pct'], '{:.1f}')} | "
+            + " | ".join(
+                _fmt(tot[k], "{:.4f}") for k in ("coverage_min", "coverage_p5", "coverage_median")
+            )
+            + f" | {tot['below_target']} |"
+        )
+    lines.append("")
     errors = [r for r in rows if r.get("status") == "error"]
     if errors:
         lines.append("## Failed runs")

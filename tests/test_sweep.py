@@ -382,3 +382,88 @@ def test_cli_refuses_an_empty_world_folder_with_one_line(tmp_path: Path) -> None
     lines = p.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "no world YAML" in lines[0]
     assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------- per-planner totals
+def _totals_table(md: str) -> dict[str, list[str]]:
+    """The rows of the summary's per-planner table over every run, by method."""
+    lines = md.splitlines()
+    i = lines.index("## Every run, per planner")
+    out: dict[str, list[str]] = {}
+    for ln in lines[i + 4 :]:
+        if not ln.startswith("|"):
+            break
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        out[cells[0]] = cells[1:]
+    return out
+
+
+def test_per_planner_totals_known_answer() -> None:
+    import numpy as np
+
+    from explore_slam.sweep import planner_totals, summary_markdown
+
+    covs = [0.99, 0.95, 1.0, 0.96, 0.98]
+    rows: list[dict[str, Any]] = [
+        {
+            "world": "w",
+            "planner": "dfs",
+            "start": i + 1,
+            "seed": 0,
+            "status": "complete" if c >= 0.97 else "budget_exhausted",
+            "coverage": c,
+            "folder": f"runs/w/dfs/start{i + 1}/seed0",
+        }
+        for i, c in enumerate(covs)
+    ]
+    rows.append(
+        {"world": "w", "planner": "dfs", "start": 6, "seed": 0, "status": "error",
+         "error": "boom", "folder": "runs/w/dfs/start6/seed0"}
+    )  # fmt: skip
+    rows.append(
+        {"world": "w", "planner": "sf", "start": 1, "seed": 0, "status": "stuck",
+         "coverage": 0.5, "folder": "runs/w/sf/start1/seed0"}
+    )  # fmt: skip
+    t = planner_totals(rows, "dfs")
+    assert t["runs"] == 6 and t["complete_pct"] == pytest.approx(100 * 3 / 6)
+    assert t["coverage_min"] == 0.95 and t["below_target"] == 2
+    assert t["coverage_p5"] == pytest.approx(float(np.percentile(covs, 5)))
+    assert t["coverage_median"] == pytest.approx(0.98)
+    table = _totals_table(summary_markdown(rows))
+    assert table["DFS"] == ["6", "50.0", "0.9500", f"{np.percentile(covs, 5):.4f}", "0.9800", "2"]
+    assert table["SF"] == ["1", "0.0", "0.5000", "0.5000", "0.5000", "1"]
+    assert planner_totals(rows, "bfs")["complete_pct"] is None
+
+
+def test_summary_totals_match_results_csv_of_a_folder_sweep(tmp_path: Path) -> None:
+    import numpy as np
+
+    from explore_slam.sweep import COVERAGE_TARGET
+
+    d = tmp_path / "worlds"
+    _tiny_copy(d, "tiny_copy")
+    out = tmp_path / "sw"
+    spec = _spec(
+        out, worlds=[str(d)], starts=[1], jobs=1, config_data={"explorer": {"max_steps": 6}}
+    )
+    res = sweep(spec)
+    assert res.ok and res.n_total == 2
+    rows = _csv_rows(out)
+    assert {r["world"] for r in rows} == {str(d / "tiny_copy.yaml")}
+    assert {r["folder"].split("/")[1] for r in rows} == {"tiny_copy"}
+    table = _totals_table((out / "summary.md").read_text())
+    for planner in ("dfs", "sf"):
+        mine = [r for r in rows if r["planner"] == planner]
+        cov = [float(r["coverage"]) for r in mine]
+        complete = 100 * sum(r["status"] == "complete" for r in mine) / len(mine)
+        assert table[planner.upper()] == [
+            str(len(mine)),
+            f"{complete:.1f}",
+            f"{min(cov):.4f}",
+            f"{np.percentile(cov, 5):.4f}",
+            f"{np.median(cov):.4f}",
+            str(sum(c < COVERAGE_TARGET for c in cov)),
+        ]
+    # The existing tables stay.
+    md = (out / "summary.md").read_text()
+    assert "| Method | DFS | SF |" in md and "| Mean over starts and seeds | DFS | SF |" in md
