@@ -12,10 +12,17 @@ import pytest
 
 from explore_slam.config import SensorConfig
 from explore_slam.sim.lidar import Lidar
+from explore_slam.slam import icp
 from explore_slam.slam.icp import (
     DEGENERATE_RATIO,
+    LINE_FLATNESS,
+    NORMAL_MAX_RADIUS_M,
+    NORMAL_NEIGHBOURS,
     PRIOR_SIGMA,
     IcpResult,
+    PointIndex,
+    line_normals,
+    prepare,
     register,
     without_degenerate,
 )
@@ -138,3 +145,80 @@ def test_degenerate_direction_is_emptied_and_others_kept() -> None:
         assert u @ after @ u == pytest.approx(u @ before @ u, rel=1e-6)
     room = np.diag([1e-6, 2e-6, 4e-7])
     np.testing.assert_array_equal(without_degenerate(room, DEGENERATE_RATIO), room)
+
+
+@pytest.mark.parametrize("rel", [gtsam.Pose2(), gtsam.Pose2(0.4, -0.25, 0.15)])
+def test_exact_ranges_give_the_exact_pose_and_a_finite_covariance(rel: gtsam.Pose2) -> None:
+    """Under ``noise: off`` the residual can be exactly zero (a scan against itself, or against
+    an exact copy seen from elsewhere): the covariance must stay finite and sensible (floored
+    by RESIDUAL_SIGMA_FLOOR_M), not infinitely confident."""
+    world = room_world()
+    ref = Lidar(SensorConfig(range_sigma_m=0.0)).scan(world, gtsam.Pose2(5.0, 3.0, 0.4), None)
+    ref_pts = ref.points()
+    m = rel.inverse().matrix()
+    pts = ref_pts @ m[:2, :2].T + m[:2, 2]  # the same endpoints in the frame of ``rel``
+    guess = rel.compose(gtsam.Pose2(0.05, -0.04, 0.02))
+    r = register(pts, ref_pts, guess, 0.3, 0.0)
+    assert r is not None and r.converged
+    assert rel.equals(r.pose, 1e-9)
+    assert r.rmse_m < 1e-9
+    assert np.all(np.isfinite(r.covariance))
+    sd = np.sqrt(np.linalg.eigvalsh(r.covariance))
+    assert sd.min() > 1e-5 and sd.max() < 1e-2
+    cov = without_degenerate(r.covariance * 4.0, DEGENERATE_RATIO)
+    assert np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_nearest_neighbours_match_a_brute_force_search() -> None:
+    """The hash-grid search returns the k nearest points within the radius, as a brute-force
+    search does, over seeded random scenes (clusters, lines, duplicates, queries off the grid)."""
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        n = int(rng.integers(5, 400))
+        pts = rng.normal(0.0, float(rng.uniform(0.05, 4.0)), (n, 2))
+        if trial % 3 == 0:
+            pts[: n // 2, 1] = 0.25  # points on a line
+        if trial % 4 == 0:
+            pts[-5:] = pts[0]  # duplicates
+        pts = np.ascontiguousarray(pts)
+        grid = icp._index_args(PointIndex.build(pts))
+        k = int(rng.integers(1, 8))
+        best_i = np.empty(k, dtype=np.int64)
+        best_d2 = np.empty(k)
+        for q in rng.normal(0.0, 3.0, (50, 2)):
+            radius = float(rng.uniform(0.01, 1.0))
+            found = icp._nearest(q[0], q[1], radius, pts, grid, k, best_i, best_d2, False)
+            d2 = np.sum((pts - q) ** 2, axis=1)
+            inside = np.sort(d2[d2 < radius * radius])[:k]
+            assert found == len(inside)
+            np.testing.assert_allclose(best_d2[:found], inside, rtol=1e-12, atol=0.0)
+            np.testing.assert_allclose(d2[best_i[:found]], inside, rtol=1e-12, atol=0.0)
+
+
+def test_line_normals_match_a_brute_force_reference() -> None:
+    """Normals and line flags of ray-cast rooms against the principal axes of each point's
+    brute-force nearest neighbours."""
+    world = room_world()
+    lidar = Lidar(SensorConfig(range_sigma_m=0.01))
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        where = gtsam.Pose2(float(rng.uniform(2, 10)), float(rng.uniform(2, 8)), 0.3)
+        ref = prepare(lidar.scan(world, where, rng).points()).points
+        normals, ok = line_normals(ref, PointIndex.build(ref))
+        d2 = np.sum((ref[:, None, :] - ref[None, :, :]) ** 2, axis=2)
+        nearest = np.argsort(d2, axis=1, kind="stable")[:, :NORMAL_NEIGHBOURS]
+        nb = ref[nearest]
+        cov = np.einsum(
+            "nki,nkj->nij", nb - nb.mean(axis=1, keepdims=True), nb - nb.mean(axis=1, keepdims=True)
+        )
+        vals, vecs = np.linalg.eigh(cov / NORMAL_NEIGHBOURS)
+        far = np.sqrt(d2[np.arange(len(ref)), nearest[:, -1]])
+        want_ok = (np.sqrt(np.maximum(vals[:, 0], 0)) <= LINE_FLATNESS * np.sqrt(vals[:, 1])) & (
+            far <= NORMAL_MAX_RADIUS_M
+        )
+        assert np.array_equal(ok, want_ok)
+        want = vecs[:, :, 0]  # the minor axis
+        want[np.einsum("ij,ij->i", want, ref) > 0] *= -1.0
+        both = ok & want_ok
+        np.testing.assert_allclose(normals[both], want[both], atol=1e-6)
+        np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0)

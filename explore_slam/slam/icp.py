@@ -16,6 +16,11 @@ the residual is the distance to the reference point's local line (normal from th
 axes of its neighbours), and Gauss-Newton with Huber weights solves for the pose. The pairing
 distance shrinks from ``icp_max_distance_m`` to a few range sigmas over the iterations.
 
+The pairing and the iterations are compiled (numba): the reference points are hashed into a
+square grid of ``CELL_M`` cells once per reference scan, and each nearest-neighbour query
+visits rings of cells around its own until no closer point can lie farther out, so a
+registration costs well under a millisecond.
+
 Frames: ``points`` and ``reference`` are (n, 2) endpoints in metres, each in its own robot
 frame; ``guess`` and the result are the new scan's pose in the reference scan's frame.
 Covariances are in GTSAM's convention for ``Pose2`` (x, y in the new scan's frame, then
@@ -28,8 +33,8 @@ import math
 from dataclasses import dataclass
 
 import gtsam
+import numba
 import numpy as np
-from scipy.spatial import cKDTree
 
 #: Neighbours (including the point) whose principal axes give a reference point's normal.
 NORMAL_NEIGHBOURS = 6
@@ -53,6 +58,23 @@ DEGENERATE_RATIO = 5.0
 HUBER_M = 0.03
 #: The pairing distance never shrinks below this many range sigmas (metres once multiplied).
 MIN_PAIRING_SIGMAS = 5.0
+#: Floor of the residual standard deviation that scales the covariance, metres, below any
+#: real scanner's range noise: exact ranges (``noise: off``) of straight walls leave a zero
+#: residual, which would make the information matrix infinite.
+RESIDUAL_SIGMA_FLOOR_M = 1e-3
+#: Side of the cells the reference points are hashed into, metres: about the beam spacing
+#: at a few metres, so a converged query looks at its own cell and the eight around it.
+CELL_M = 0.1
+#: The hash grid has at most this many cells; a wider scan gets larger cells.
+MAX_CELLS = 1 << 20
+
+#: A :class:`PointIndex` as the compiled kernels take it: x0, y0, cell_m, rows, cols, start, order.
+IndexTuple = tuple[float, float, float, int, int, np.ndarray, np.ndarray]
+
+# Outcomes of the compiled iterations.
+_OK = 0
+_FEW_PAIRS = 1
+_SINGULAR = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,13 +94,45 @@ class IcpResult:
 
 
 @dataclass(frozen=True, eq=False)
+class PointIndex:
+    """Points hashed into a square grid for nearest-neighbour queries: cell ``(row, col)``
+    covers ``[x0 + col * cell_m, x0 + (col + 1) * cell_m) x [y0 + row * cell_m, ...)`` in the
+    points' frame (metres); the indices of its points are ``order[start[k]:start[k + 1]]``
+    with ``k = row * cols + col``."""
+
+    x0: float
+    y0: float
+    cell_m: float
+    rows: int
+    cols: int
+    start: np.ndarray
+    """int64 (rows * cols + 1,) offsets into ``order``."""
+    order: np.ndarray
+    """int64 (m,) point indices sorted by cell."""
+
+    @staticmethod
+    def build(points: np.ndarray) -> PointIndex:
+        """The index of ``points`` ((m, 2) finite, metres); an empty one for no points."""
+        if len(points) == 0:
+            return PointIndex(0.0, 0.0, CELL_M, 1, 1, np.zeros(2, np.int64), np.zeros(0, np.int64))
+        lo = points.min(axis=0)
+        span = points.max(axis=0) - lo
+        cell = CELL_M
+        while (int(span[0] / cell) + 1) * (int(span[1] / cell) + 1) > MAX_CELLS:
+            cell *= 2.0
+        cols, rows = int(span[0] / cell) + 1, int(span[1] / cell) + 1
+        start, order = _hash_points(points, float(lo[0]), float(lo[1]), cell, rows, cols)
+        return PointIndex(float(lo[0]), float(lo[1]), cell, rows, cols, start, order)
+
+
+@dataclass(frozen=True, eq=False)
 class ReferenceScan:
-    """A reference scan prepared for :func:`register`: its points, their search tree and
+    """A reference scan prepared for :func:`register`: its points, their search index and
     their oriented line normals. Prepare once per scan that is registered against often."""
 
     points: np.ndarray
     """(m, 2) finite endpoints, metres, in the scan's robot frame."""
-    tree: cKDTree
+    index: PointIndex
     normals: np.ndarray
     """(m, 2) unit normals pointing toward the sensor (the origin)."""
     has_normal: np.ndarray
@@ -88,36 +142,24 @@ class ReferenceScan:
 def prepare(reference: np.ndarray) -> ReferenceScan:
     """The :class:`ReferenceScan` of ``reference`` ((m, 2) endpoints in metres)."""
     ref = np.asarray(reference, dtype=np.float64).reshape(-1, 2)
-    ref = ref[np.all(np.isfinite(ref), axis=1)]
-    tree = cKDTree(ref)
+    ref = np.ascontiguousarray(ref[np.all(np.isfinite(ref), axis=1)])
+    index = PointIndex.build(ref)
     if len(ref) < 3:
-        return ReferenceScan(ref, tree, np.zeros_like(ref), np.zeros(len(ref), dtype=bool))
-    normals, ok = line_normals(ref, tree)
-    return ReferenceScan(ref, tree, normals, ok)
+        return ReferenceScan(ref, index, np.zeros_like(ref), np.zeros(len(ref), dtype=bool))
+    normals, ok = line_normals(ref, index)
+    return ReferenceScan(ref, index, normals, ok)
 
 
-def line_normals(reference: np.ndarray, tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+def line_normals(reference: np.ndarray, index: PointIndex) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals (n, 2) of ``reference``'s local lines, pointing toward the sensor at the
     origin, and a bool (n,) of the points that have one (their neighbourhood is line-like and
-    compact). The principal axes of each 2 x 2 neighbourhood covariance in closed form."""
+    compact). ``index``: the :class:`PointIndex` of ``reference``. The principal axes of each
+    2 x 2 neighbourhood covariance in closed form."""
     k = min(NORMAL_NEIGHBOURS, len(reference))
-    dist, idx = tree.query(reference, k=k)
-    nb = reference[idx]  # (n, k, 2)
-    centred = nb - nb.mean(axis=1, keepdims=True)
-    a = np.einsum("nk,nk->n", centred[:, :, 0], centred[:, :, 0]) / k
-    b = np.einsum("nk,nk->n", centred[:, :, 0], centred[:, :, 1]) / k
-    c = np.einsum("nk,nk->n", centred[:, :, 1], centred[:, :, 1]) / k
-    # Major axis at angle phi = atan2(2b, a - c) / 2; the normal is perpendicular to it.
-    phi = 0.5 * np.arctan2(2.0 * b, a - c)
-    normals = np.stack([-np.sin(phi), np.cos(phi)], axis=1)
-    half = np.sqrt(np.maximum(0.25 * (a - c) ** 2 + b * b, 0.0))
-    lo = np.sqrt(np.maximum(0.5 * (a + c) - half, 0.0))
-    hi = np.sqrt(np.maximum(0.5 * (a + c) + half, 0.0))
-    # Oriented toward the reference sensor (the origin): the side of the surface it saw.
-    flip = np.einsum("ij,ij->i", normals, reference) > 0.0
-    normals[flip] *= -1.0
-    flat = lo <= LINE_FLATNESS * np.maximum(hi, 1e-12)
-    ok = flat & (dist[:, -1] <= NORMAL_MAX_RADIUS_M) & (k >= 3)
+    normals = np.zeros((len(reference), 2))
+    ok = np.zeros(len(reference), dtype=np.bool_)
+    if k >= 3:
+        _line_normals(reference, _index_args(index), k, normals, ok)
     return normals, ok
 
 
@@ -133,62 +175,39 @@ def register(
     ``points`` (n, 2) and ``reference`` (m, 2, or prepared by :func:`prepare`): endpoints in
     metres in their own robot frames. ``max_distance_m``: pairing distance of the first
     iteration (the guess's expected error); ``range_sigma_m``: the sensor's range noise, which
-    scales the covariance and the smallest pairing distance. Returns None when either scan
-    has too few points or too few pairs form (nothing to register).
+    scales the covariance (floored by ``RESIDUAL_SIGMA_FLOOR_M``) and the smallest pairing
+    distance. Returns None when either scan has too few points or too few pairs form
+    (nothing to register).
     """
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    pts = np.ascontiguousarray(pts[np.all(np.isfinite(pts), axis=1)])
     prepared = reference if isinstance(reference, ReferenceScan) else prepare(reference)
     ref = prepared.points
     if len(pts) < 10 or len(ref) < 10:
         return None
-    tree, normals, has_normal = prepared.tree, prepared.normals, prepared.has_normal
     x = np.array([guess.x(), guess.y(), guess.theta()], dtype=np.float64)
     floor = MIN_PAIRING_SIGMAS * max(range_sigma_m, 1e-3)
     gate = max(max_distance_m, floor)
-    converged = False
-    dx = np.zeros(3)
-    jtj = np.eye(3)
-    res = np.zeros(0)
-    w = np.zeros(0)
-    for _ in range(MAX_ITERATIONS):
-        c, s = math.cos(x[2]), math.sin(x[2])
-        rot = np.array([[c, -s], [s, c]])
-        moved = pts @ rot.T + x[:2]
-        dist, idx = tree.query(moved, distance_upper_bound=gate)
-        pair = np.isfinite(dist)
-        pair[pair] &= has_normal[idx[pair]]
-        # A surface is seen from one side: the new sensor must stand on the side the
-        # reference saw, or the two faces of a thin wall would be paired (a wall's
-        # thickness of error, confidently).
-        j = idx[pair]
-        pair[pair] &= np.einsum("ij,ij->i", normals[j], x[:2] - ref[j]) > 0.0
-        if int(pair.sum()) < 10:
-            return None
-        p, q, nrm = moved[pair], ref[idx[pair]], normals[idx[pair]]
-        res = np.einsum("ij,ij->i", nrm, p - q)
-        rp = (pts[pair]) @ rot.T  # rotated, not translated: d(moved)/d(theta) = perp(rp)
-        jac = np.column_stack([nrm[:, 0], nrm[:, 1], nrm[:, 1] * rp[:, 0] - nrm[:, 0] * rp[:, 1]])
-        a = np.abs(res)
-        w = np.where(a <= HUBER_M, 1.0, HUBER_M / np.maximum(a, 1e-12))
-        jtj = jac.T @ (jac * w[:, None])
-        jtr = jac.T @ (w * res)
-        try:
-            dx = -np.linalg.solve(jtj + 1e-9 * np.eye(3), jtr)
-        except np.linalg.LinAlgError:
-            return None
-        x += dx
-        gate = max(floor, 0.7 * gate)
-        if gate <= floor and np.max(np.abs(dx)) < CONVERGED_STEP:
-            converged = True
-            break
-    else:
-        # Out of iterations: converged if it has settled (pairings that flip back and forth
-        # at the pairing distance leave a step of this order).
-        converged = bool(np.max(np.abs(dx)) < SETTLED_STEP)
-    n_pairs = len(res)
+    jtj = np.zeros((3, 3))
+    # stats: sum of w * r^2, sum of r^2, number of pairs (of the last iteration).
+    stats = np.zeros(3)
+    status, converged = _iterate(
+        pts,
+        ref,
+        prepared.normals,
+        prepared.has_normal,
+        _index_args(prepared.index),
+        x,
+        gate,
+        floor,
+        jtj,
+        stats,
+    )
+    if status != _OK:
+        return None
+    n_pairs = int(stats[2])
     dof = max(n_pairs - 3, 1)
-    sigma2 = max(float(np.sum(w * res * res)) / dof, range_sigma_m**2)
+    sigma2 = max(float(stats[0]) / dof, max(range_sigma_m, RESIDUAL_SIGMA_FLOOR_M) ** 2)
     # A weak prior (PRIOR_SIGMA) bounds the covariance along directions the scans leave
     # unconstrained (along a featureless corridor), keeping the pose graph well conditioned.
     info = jtj / sigma2 + np.eye(3) / PRIOR_SIGMA**2
@@ -204,10 +223,280 @@ def register(
         pose=gtsam.Pose2(float(x[0]), float(x[1]), float(x[2])),
         covariance=np.asarray(0.5 * (cov + cov.T)),
         inlier_fraction=n_pairs / len(pts),
-        rmse_m=float(math.sqrt(np.mean(res * res))),
+        rmse_m=float(math.sqrt(stats[1] / n_pairs)),
         n_pairs=n_pairs,
-        converged=converged,
+        converged=bool(converged),
     )
+
+
+def _index_args(index: PointIndex) -> IndexTuple:
+    """``index`` as the tuple the compiled kernels take."""
+    return index.x0, index.y0, index.cell_m, index.rows, index.cols, index.start, index.order
+
+
+# ---------------------------------------------------------------- compiled kernels
+
+
+@numba.njit(cache=True, nogil=True)
+def _hash_points(
+    points: np.ndarray, x0: float, y0: float, cell: float, rows: int, cols: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Counting sort of ``points`` (m, 2) by cell: ``(start, order)`` of :class:`PointIndex`."""
+    m = points.shape[0]
+    key = np.empty(m, dtype=np.int64)
+    start = np.zeros(rows * cols + 1, dtype=np.int64)
+    for i in range(m):
+        c = min(max(int((points[i, 0] - x0) / cell), 0), cols - 1)
+        r = min(max(int((points[i, 1] - y0) / cell), 0), rows - 1)
+        key[i] = r * cols + c
+        start[key[i] + 1] += 1
+    for k in range(rows * cols):
+        start[k + 1] += start[k]
+    fill = start[:-1].copy()
+    order = np.empty(m, dtype=np.int64)
+    for i in range(m):
+        order[fill[key[i]]] = i
+        fill[key[i]] += 1
+    return start, order
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest(
+    qx: float,
+    qy: float,
+    radius: float,
+    points: np.ndarray,
+    grid: IndexTuple,
+    k: int,
+    best_i: np.ndarray,
+    best_d2: np.ndarray,
+    inclusive: bool,
+) -> int:
+    """The ``k`` points nearest ``(qx, qy)`` within ``radius`` (metres; distance below it, or
+    up to it when ``inclusive``), nearest first, into ``best_i`` / ``best_d2`` (squared
+    distances); returns how many were found.
+
+    Rings of cells around the query's own are visited outward: a point in ring ``r`` is more
+    than ``(r - 1) * cell`` away along one axis, so the search ends once that exceeds the
+    k-th distance found (or the radius)."""
+    x0, y0, cell, rows, cols, start, order = grid
+    if (
+        qx < x0 - radius
+        or qy < y0 - radius
+        or qx > x0 + cols * cell + radius
+        or qy > y0 + rows * cell + radius
+    ):
+        return 0
+    r2 = radius * radius
+    cq = int(math.floor((qx - x0) / cell))
+    rq = int(math.floor((qy - y0) / cell))
+    found = 0
+    ring = 0
+    while True:
+        reach = (ring - 1) * cell
+        if ring > 0 and reach > 0.0:
+            if reach > radius:
+                break
+            if found == k and reach * reach >= best_d2[k - 1]:
+                break
+        for row in range(max(rq - ring, 0), min(rq + ring, rows - 1) + 1):
+            edge = row == rq - ring or row == rq + ring
+            step = 1 if edge else 2 * ring
+            col = cq - ring
+            while col <= cq + ring:
+                if 0 <= col < cols:
+                    cell_k = row * cols + col
+                    for j in range(start[cell_k], start[cell_k + 1]):
+                        p = order[j]
+                        dx = points[p, 0] - qx
+                        dy = points[p, 1] - qy
+                        d2 = dx * dx + dy * dy
+                        if d2 > r2 or (d2 == r2 and not inclusive):
+                            continue
+                        if found == k and d2 >= best_d2[k - 1]:
+                            continue
+                        # Insert into the sorted list of the best so far.
+                        pos = found if found < k else k - 1
+                        while pos > 0 and best_d2[pos - 1] > d2:
+                            best_d2[pos] = best_d2[pos - 1]
+                            best_i[pos] = best_i[pos - 1]
+                            pos -= 1
+                        best_d2[pos] = d2
+                        best_i[pos] = p
+                        if found < k:
+                            found += 1
+                col += step
+        ring += 1
+    return found
+
+
+@numba.njit(cache=True, nogil=True)
+def _line_normals(
+    ref: np.ndarray,
+    grid: IndexTuple,
+    k: int,
+    normals: np.ndarray,
+    ok: np.ndarray,
+) -> None:
+    """Fills ``normals`` (m, 2) and ``ok`` (m,) (see :func:`line_normals`) from each point's
+    ``k`` nearest neighbours (itself included) within ``NORMAL_MAX_RADIUS_M``."""
+    best_i = np.empty(k, dtype=np.int64)
+    best_d2 = np.empty(k)
+    for i in range(ref.shape[0]):
+        px, py = ref[i, 0], ref[i, 1]
+        n = _nearest(px, py, NORMAL_MAX_RADIUS_M, ref, grid, k, best_i, best_d2, True)
+        mx = 0.0
+        my = 0.0
+        for j in range(n):
+            mx += ref[best_i[j], 0]
+            my += ref[best_i[j], 1]
+        mx /= k
+        my /= k
+        a = 0.0
+        b = 0.0
+        c = 0.0
+        for j in range(n):
+            ex = ref[best_i[j], 0] - mx
+            ey = ref[best_i[j], 1] - my
+            a += ex * ex
+            b += ex * ey
+            c += ey * ey
+        a /= k
+        b /= k
+        c /= k
+        # Major axis at angle phi = atan2(2b, a - c) / 2; the normal is perpendicular to it.
+        phi = 0.5 * math.atan2(2.0 * b, a - c)
+        nx, ny = -math.sin(phi), math.cos(phi)
+        half = math.sqrt(max(0.25 * (a - c) ** 2 + b * b, 0.0))
+        lo = math.sqrt(max(0.5 * (a + c) - half, 0.0))
+        hi = math.sqrt(max(0.5 * (a + c) + half, 0.0))
+        # Oriented toward the reference sensor (the origin): the side of the surface it saw.
+        if nx * px + ny * py > 0.0:
+            nx, ny = -nx, -ny
+        normals[i, 0] = nx
+        normals[i, 1] = ny
+        # A neighbourhood short of k points within the radius is too sparse.
+        ok[i] = n == k and lo <= LINE_FLATNESS * max(hi, 1e-12)
+
+
+@numba.njit(cache=True, nogil=True)
+def _solve3(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> bool:
+    """``out = a^-1 b`` for a 3 x 3 ``a`` by Gaussian elimination with partial pivoting (``a``
+    and ``b`` are overwritten); False if ``a`` is singular."""
+    for col in range(3):
+        piv = col
+        for r in range(col + 1, 3):
+            if abs(a[r, col]) > abs(a[piv, col]):
+                piv = r
+        if a[piv, col] == 0.0:
+            return False
+        if piv != col:
+            for c in range(3):
+                a[col, c], a[piv, c] = a[piv, c], a[col, c]
+            b[col], b[piv] = b[piv], b[col]
+        for r in range(col + 1, 3):
+            f = a[r, col] / a[col, col]
+            for c in range(col, 3):
+                a[r, c] -= f * a[col, c]
+            b[r] -= f * b[col]
+    for r in range(2, -1, -1):
+        acc = b[r]
+        for c in range(r + 1, 3):
+            acc -= a[r, c] * out[c]
+        out[r] = acc / a[r, r]
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _iterate(
+    pts: np.ndarray,
+    ref: np.ndarray,
+    normals: np.ndarray,
+    has_normal: np.ndarray,
+    grid: IndexTuple,
+    x: np.ndarray,
+    gate: float,
+    floor: float,
+    jtj: np.ndarray,
+    stats: np.ndarray,
+) -> tuple[int, bool]:
+    """Gauss-Newton with Huber weights from the pose ``x`` (3,) (updated in place).
+
+    Each iteration pairs every point of ``pts`` at the current pose with its nearest
+    reference point within the pairing distance ``gate`` (metres) and keeps the pair if that
+    point has a normal and the sensor stands on the side of the surface the reference saw;
+    the distance then shrinks by 0.7 down to ``floor``. Fills ``jtj`` (3, 3, weighted normal
+    equations) and ``stats`` (sum of w r^2, sum of r^2, pairs) of the last iteration; returns
+    ``(outcome, converged)``."""
+    n = pts.shape[0]
+    best_i = np.empty(1, dtype=np.int64)
+    best_d2 = np.empty(1)
+    a = np.empty((3, 3))
+    g = np.empty(3)
+    dx = np.zeros(3)
+    converged = False
+    for _ in range(MAX_ITERATIONS):
+        c, s = math.cos(x[2]), math.sin(x[2])
+        for i in range(3):
+            g[i] = 0.0
+            for j in range(3):
+                jtj[i, j] = 0.0
+        sum_wrr = 0.0
+        sum_rr = 0.0
+        pairs = 0
+        for i in range(n):
+            # rotated, not translated: d(moved)/d(theta) = perp(rp)
+            rpx = pts[i, 0] * c - pts[i, 1] * s
+            rpy = pts[i, 0] * s + pts[i, 1] * c
+            mx, my = rpx + x[0], rpy + x[1]
+            if _nearest(mx, my, gate, ref, grid, 1, best_i, best_d2, False) == 0:
+                continue
+            q = best_i[0]
+            if not has_normal[q]:
+                continue
+            nx, ny = normals[q, 0], normals[q, 1]
+            # A surface is seen from one side: the new sensor must stand on the side the
+            # reference saw, or the two faces of a thin wall would be paired (a wall's
+            # thickness of error, confidently).
+            if nx * (x[0] - ref[q, 0]) + ny * (x[1] - ref[q, 1]) <= 0.0:
+                continue
+            r = nx * (mx - ref[q, 0]) + ny * (my - ref[q, 1])
+            j0, j1, j2 = nx, ny, ny * rpx - nx * rpy
+            ar = abs(r)
+            w = 1.0 if ar <= HUBER_M else HUBER_M / max(ar, 1e-12)
+            jtj[0, 0] += w * j0 * j0
+            jtj[0, 1] += w * j0 * j1
+            jtj[0, 2] += w * j0 * j2
+            jtj[1, 1] += w * j1 * j1
+            jtj[1, 2] += w * j1 * j2
+            jtj[2, 2] += w * j2 * j2
+            g[0] += w * r * j0
+            g[1] += w * r * j1
+            g[2] += w * r * j2
+            sum_wrr += w * r * r
+            sum_rr += r * r
+            pairs += 1
+        if pairs < 10:
+            return _FEW_PAIRS, False
+        jtj[1, 0], jtj[2, 0], jtj[2, 1] = jtj[0, 1], jtj[0, 2], jtj[1, 2]
+        stats[0], stats[1], stats[2] = sum_wrr, sum_rr, pairs
+        for i in range(3):
+            for j in range(3):
+                a[i, j] = jtj[i, j]
+            a[i, i] += 1e-9
+            g[i] = -g[i]
+        if not _solve3(a, g, dx):
+            return _SINGULAR, False
+        for i in range(3):
+            x[i] += dx[i]
+        gate = max(floor, 0.7 * gate)
+        step = max(abs(dx[0]), abs(dx[1]), abs(dx[2]))
+        if gate <= floor and step < CONVERGED_STEP:
+            return _OK, True
+        # Out of iterations: converged if it has settled (pairings that flip back and forth
+        # at the pairing distance leave a step of this order).
+        converged = step < SETTLED_STEP
+    return _OK, converged
 
 
 def without_degenerate(
