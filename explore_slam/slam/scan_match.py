@@ -24,6 +24,9 @@ fast with Olson's multi-resolution branch and bound:
 * Ambiguity: the search goes on for a distinct pose (endpoints on average >= 3 sigma away
   from the best's) scoring at least ``match_ambiguity_ratio`` times the best; if one exists
   the match is ambiguous (a corridor, a repeated structure) and not ``ok``.
+
+The fields are made with OpenCV; the rotations, the search, the covariance and the
+refinement are compiled (numba), scores summed in float64.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from dataclasses import dataclass
 
 import cv2
 import gtsam
+import numba
 import numpy as np
 
 from explore_slam.config import SlamConfig
@@ -70,7 +74,8 @@ WINDOW_THETA_MAX_RAD = math.radians(30.0)
 REFINE_ITERATIONS = 10
 #: The refinement stays within this many lattice steps of the lattice optimum on every axis.
 REFINE_MAX_STEPS = 2
-#: Expand this many coarse blocks per batch in the branch and bound (vectorisation vs waste).
+#: Expand this many coarse blocks per batch in the branch and bound (the result is exact for
+#: any; compiled, 1 and 8 cost the same).
 BNB_BATCH = 8
 
 
@@ -156,10 +161,10 @@ def match_scan(
     covers ``prior.x() +- window_xy_m``, ``prior.y() +- window_xy_m`` (metres, rounded up to whole
     cells) and ``prior.theta() +- window_theta_rad`` (rounded up to whole rotation steps, at
     least one); the result is the exact best of that lattice of poses, refined below the cell
-    size. Median 4 ms for 360 points, +-0.5 m / +-10 degrees on a 130 x 130 map (numpy only).
+    size. Median about 1 ms for 360 points, +-0.5 m / +-10 degrees on a 130 x 130 map.
     """
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    pts = np.ascontiguousarray(pts[np.all(np.isfinite(pts), axis=1)])
     n = int(pts.shape[0])
     res = grid.resolution
     wc = max(1, math.ceil(max(0.0, window_xy_m) / res - 1e-9))
@@ -180,7 +185,6 @@ def match_scan(
     reach = wc + max(COV_HALF_CELLS, blk) + 1
     pad = 2 * reach
     fpad = np.pad(field, pad)
-    hp, wp = fpad.shape
     cpad = cv2.dilate(
         fpad,
         np.ones((blk, blk), np.uint8),
@@ -189,94 +193,37 @@ def match_scan(
         borderValue=0,
     )
     logf = np.log(POINT_LIKELIHOOD_FLOOR + (1.0 - POINT_LIKELIHOOD_FLOOR) * fpad).astype(np.float32)
-    f_flat, c_flat, l_flat = fpad.ravel(), cpad.ravel(), logf.ravel()
 
-    # Rotate the points once per rotation (about the prior's position), in grid cells.
+    # The valid points' flat cell indices per rotation (about the prior's position), in the
+    # padded grid; shifts are relative to the prior's own (sub-cell) position: shift (a, b)
+    # moves it by (b * res, a * res) metres.
     ox, oy = grid.frame.origin
-    base = np.empty((d_theta.size, n), dtype=np.int64)
-    valid = np.empty((d_theta.size, n), dtype=np.float32)
-    rel = np.empty((d_theta.size, n, 2))  # endpoints relative to the prior position, metres
-    homog = np.hstack([pts, np.ones((n, 1))])
-    for k, dt in enumerate(d_theta):
-        m = gtsam.Pose2(prior.x(), prior.y(), prior.theta() + float(dt)).matrix()
-        xy = homog @ m[:2, :].T  # (n, 2) in the grid frame
-        rel[k] = xy - (prior.x(), prior.y())
-        col = np.floor((xy[:, 0] - ox) / res).astype(np.int64) + pad
-        row = np.floor((xy[:, 1] - oy) / res).astype(np.int64) + pad
-        ok = (row >= reach) & (row < hp - reach) & (col >= reach) & (col < wp - reach)
-        row[~ok] = reach
-        col[~ok] = reach
-        base[k] = row * wp + col
-        valid[k] = ok
-    # Shifts are relative to the prior's own (sub-cell) position: shift (a, b) moves it by
-    # (b * res, a * res) metres.
-
-    # Coarse level: blocks of blk x blk shifts, bound = mean of the max-pooled field.
-    starts = np.arange(-wc, wc + 1, blk)
-    grid_a, grid_b = np.meshgrid(starts, starts, indexing="ij")
-    sa, sb = grid_a.ravel(), grid_b.ravel()
-    coarse_off = sa * wp + sb  # (S,)
-    bounds = _scores(c_flat, base, valid, coarse_off[None, :]) / n  # (R, S)
-    order = np.argsort(-bounds, axis=None, kind="stable")
-    cand_r, cand_s = np.unravel_index(order, bounds.shape)
-    cand_bound = bounds.ravel()[order]
-
-    grid_fa, grid_fb = np.meshgrid(np.arange(blk), np.arange(blk), indexing="ij")
-    fa, fb = grid_fa.ravel(), grid_fb.ravel()
-
-    def expand(lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Fine scores of coarse candidates ``lo:hi``: (B, blk^2) scores, rotation, a, b."""
-        r = cand_r[lo:hi]
-        a = sa[cand_s[lo:hi]][:, None] + fa[None, :]
-        b = sb[cand_s[lo:hi]][:, None] + fb[None, :]
-        off = a * wp + b
-        sc = _scores(f_flat, base[r], valid[r], off) / n
-        sc[(a > wc) | (b > wc)] = -1.0  # past the window's far edge
-        return sc, np.broadcast_to(r[:, None], a.shape), a, b
-
-    best = -1.0
-    best_rab = (kr, 0, 0)
-    seen: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    i = 0
-    while i < cand_bound.size and cand_bound[i] > best:
-        j = min(i + BNB_BATCH, cand_bound.size)
-        sc, r, a, b = expand(i, j)
-        seen.append((sc, r, a, b))
-        flat = int(np.argmax(sc))
-        if sc.flat[flat] > best:
-            best = float(sc.flat[flat])
-            best_rab = (int(r.flat[flat]), int(a.flat[flat]), int(b.flat[flat]))
-        i = j
-
-    # Ambiguity: a distinct pose reaching ratio * best? Among the expanded blocks first, then
-    # the remaining ones whose bound can still reach the threshold.
-    threshold = config.match_ambiguity_ratio * best
-    rb, ab, bb = best_rab
-    q2 = float(np.mean(np.sum(rel[rb] ** 2, axis=1)))
-    qbar = rel[rb].mean(axis=0)
-
-    def distinct_max(sc: np.ndarray, r: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-        dth = d_theta[r] - d_theta[rb]
-        tx, ty = (b - bb) * res, (a - ab) * res
-        cth, sth = np.cos(dth), np.sin(dth)
-        # mean |(R(dth) - I) q + t|^2 over the best pose's endpoints q (relative, metres)
-        rq_x = (cth - 1.0) * qbar[0] - sth * qbar[1]
-        rq_y = sth * qbar[0] + (cth - 1.0) * qbar[1]
-        msd = 2.0 * (1.0 - cth) * q2 + tx * tx + ty * ty + 2.0 * (tx * rq_x + ty * rq_y)
-        far = msd >= (DISTINCT_RMS_CELLS * res) ** 2
-        return float(sc[far].max()) if far.any() else -1.0
-
-    second = max((distinct_max(*s) for s in seen), default=-1.0)
-    while second < threshold and i < cand_bound.size and cand_bound[i] >= threshold:
-        j = min(i + BNB_BATCH, cand_bound.size)
-        second = max(second, distinct_max(*expand(i, j)))
-        i = j
-
-    cov = _olson_covariance(l_flat, base, valid, wp, best_rab, d_theta, step, res, wc, kr)
-    lattice = gtsam.Pose2(prior.x() + bb * res, prior.y() + ab * res, prior.theta() + d_theta[rb])
-    pose = _refine(fpad, pts, lattice, (ox - pad * res, oy - pad * res), res, step)
-    ambiguous = second >= threshold
-    overlap, overlap_score = _overlap(pts, grid, pose)
+    prior_xyt = (prior.x(), prior.y(), prior.theta())
+    base, n_valid = _rotated_cells(pts, prior_xyt, d_theta, (ox, oy), res, pad, reach, fpad.shape)
+    best, rb, ab, bb, second = _search(
+        fpad.ravel(),
+        cpad.ravel(),
+        base,
+        n_valid,
+        n,
+        fpad.shape[1],
+        wc,
+        blk,
+        BNB_BATCH,
+        config.match_ambiguity_ratio,
+        pts,
+        prior_xyt,
+        d_theta,
+        res,
+    )
+    cov = _olson_covariance(
+        logf.ravel(), base, n_valid, n, fpad.shape[1], (rb, ab, bb), d_theta, res, step, wc
+    )
+    lattice = (prior.x() + bb * res, prior.y() + ab * res, prior.theta() + d_theta[rb])
+    refined = _refine(fpad, pts, lattice, (ox - pad * res, oy - pad * res), res, step)
+    pose = gtsam.Pose2(*refined)
+    ambiguous = second >= config.match_ambiguity_ratio * best
+    overlap, overlap_score = _overlap(pts, grid, field, pose)
     ok = (
         overlap_score >= config.match_min_score
         and overlap >= config.match_min_overlap
@@ -294,8 +241,11 @@ def match_scan(
     return MatchResult(pose, best, cov, n, bool(ok), max(second, 0.0), overlap, overlap_score)
 
 
-def _overlap(points: np.ndarray, grid: OccupancyGrid, pose: gtsam.Pose2) -> tuple[float, float]:
-    """(fraction of endpoints on known cells of ``grid`` at ``pose``, mean field over them).
+def _overlap(
+    points: np.ndarray, grid: OccupancyGrid, field: np.ndarray, pose: gtsam.Pose2
+) -> tuple[float, float]:
+    """(fraction of endpoints on known cells of ``grid`` at ``pose``, mean of ``field`` (the
+    grid's :func:`likelihood_field`) over them).
 
     "Known" is grown by one cell, so an endpoint just beside a mapped wall still counts.
     """
@@ -310,128 +260,360 @@ def _overlap(points: np.ndarray, grid: OccupancyGrid, pose: gtsam.Pose2) -> tupl
     on = known[rc[:, 0], rc[:, 1]]
     if not on.any():
         return 0.0, 0.0
-    field = likelihood_field(grid)
     vals = field[rc[on, 0], rc[on, 1]]
     return float(on.sum()) / len(points), float(vals.mean())
 
 
-def _scores(
-    field_flat: np.ndarray, base: np.ndarray, valid: np.ndarray, offsets: np.ndarray
-) -> np.ndarray:
-    """Sum of the field over the points for each rotation and shift.
-
-    ``base`` (R, n) flat indices, ``valid`` (R, n) weights, ``offsets`` (R or 1, S) flat
-    shifts; returns (R, S).
-    """
-    idx = base[:, None, :] + offsets[:, :, None]
-    return np.einsum("rsn,rn->rs", field_flat[idx], valid)
+# ---------------------------------------------------------------- compiled kernels
 
 
+@numba.njit(cache=True, nogil=True)
+def _rotated_cells(
+    pts: np.ndarray,
+    prior: tuple[float, float, float],
+    d_theta: np.ndarray,
+    origin: tuple[float, float],
+    res: float,
+    pad: int,
+    reach: int,
+    shape: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray]:
+    """The points ``pts`` (n, 2, robot frame) at the prior pose turned by each ``d_theta``
+    (R,), as flat indices of their cells in the field padded by ``pad`` cells (``shape``):
+    ``base`` (R, n) int64 holds in row ``k`` the ``n_valid[k]`` points whose cell lies at
+    least ``reach`` cells inside the padded array (the others score 0 at every shift)."""
+    hp, wp = shape
+    n = pts.shape[0]
+    px, py, pth = prior
+    base = np.empty((d_theta.shape[0], n), dtype=np.int64)
+    n_valid = np.zeros(d_theta.shape[0], dtype=np.int64)
+    for k in range(d_theta.shape[0]):
+        c, s = math.cos(pth + d_theta[k]), math.sin(pth + d_theta[k])
+        m = 0
+        for j in range(n):
+            x = pts[j, 0] * c + pts[j, 1] * -s + px
+            y = pts[j, 0] * s + pts[j, 1] * c + py
+            col = int(math.floor((x - origin[0]) / res)) + pad
+            row = int(math.floor((y - origin[1]) / res)) + pad
+            if reach <= row < hp - reach and reach <= col < wp - reach:
+                base[k, m] = row * wp + col
+                m += 1
+        n_valid[k] = m
+    return base, n_valid
+
+
+@numba.njit(cache=True, nogil=True)
+def _score(field: np.ndarray, base: np.ndarray, n_valid: np.ndarray, k: int, off: int) -> float:
+    """Sum of ``field`` (flat) over rotation ``k``'s valid points shifted by ``off`` cells."""
+    acc = 0.0
+    for j in range(n_valid[k]):
+        acc += field[base[k, j] + off]
+    return acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _search(
+    f_flat: np.ndarray,
+    c_flat: np.ndarray,
+    base: np.ndarray,
+    n_valid: np.ndarray,
+    n: int,
+    wp: int,
+    wc: int,
+    blk: int,
+    batch: int,
+    ratio: float,
+    pts: np.ndarray,
+    prior: tuple[float, float, float],
+    d_theta: np.ndarray,
+    res: float,
+) -> tuple[float, int, int, int, float]:
+    """Olson's branch and bound over rotations ``d_theta`` and shifts ``[-wc, wc]^2`` cells.
+
+    Coarse blocks of ``blk x blk`` shifts, bounded by the max-pooled field ``c_flat``, are
+    expanded best first at the fine level (field ``f_flat``), ``batch`` blocks at a time,
+    until no block's bound beats the best fine score; then the blocks whose bound can reach
+    ``ratio`` times the best are searched for a distinct pose (endpoints ``DISTINCT_RMS_CELLS``
+    or more away on average, RMS). Returns ``(best score, rotation index, row shift, column
+    shift, best distinct score or -1)``; scores are means over all ``n`` points."""
+    n_rot = d_theta.shape[0]
+    n_starts = (2 * wc) // blk + 1
+    n_blocks = n_starts * n_starts
+    sa = np.empty(n_blocks, dtype=np.int64)
+    sb = np.empty(n_blocks, dtype=np.int64)
+    for i in range(n_starts):
+        for j in range(n_starts):
+            sa[i * n_starts + j] = -wc + i * blk
+            sb[i * n_starts + j] = -wc + j * blk
+    bounds = np.empty(n_rot * n_blocks)
+    for k in range(n_rot):
+        for s in range(n_blocks):
+            bounds[k * n_blocks + s] = _score(c_flat, base, n_valid, k, sa[s] * wp + sb[s]) / n
+    order = np.argsort(-bounds, kind="mergesort")
+    n_cand = order.shape[0]
+
+    # Every fine score expanded, with its rotation and shifts (for the distinct search).
+    cells = blk * blk
+    seen_score = np.empty(n_cand * cells)
+    seen_r = np.empty(n_cand * cells, dtype=np.int64)
+    seen_a = np.empty(n_cand * cells, dtype=np.int64)
+    seen_b = np.empty(n_cand * cells, dtype=np.int64)
+    n_seen = 0
+
+    best = -1.0
+    rb, ab, bb = n_rot // 2, 0, 0
+    i = 0
+    while i < n_cand and bounds[order[i]] > best:
+        for c in range(i, min(i + batch, n_cand)):
+            k, s = order[c] // n_blocks, order[c] % n_blocks
+            for fa in range(blk):
+                for fb in range(blk):
+                    a, b = sa[s] + fa, sb[s] + fb
+                    sc = -1.0  # past the window's far edge
+                    if a <= wc and b <= wc:
+                        sc = _score(f_flat, base, n_valid, k, a * wp + b) / n
+                    seen_score[n_seen], seen_r[n_seen] = sc, k
+                    seen_a[n_seen], seen_b[n_seen] = a, b
+                    n_seen += 1
+                    if sc > best:
+                        best, rb, ab, bb = sc, k, a, b
+        i = min(i + batch, n_cand)
+
+    # Ambiguity: a distinct pose reaching ratio * best? Among the expanded blocks first, then
+    # the remaining ones whose bound can still reach the threshold. The mean squared
+    # displacement of the best pose's endpoints q (relative to the prior position, metres)
+    # under a pose offset (R(dth), t) is mean |(R(dth) - I) q + t|^2.
+    threshold = ratio * best
+    pth = prior[2]
+    c0, s0 = math.cos(pth + d_theta[rb]), math.sin(pth + d_theta[rb])
+    q2 = 0.0
+    qx = 0.0
+    qy = 0.0
+    for j in range(pts.shape[0]):
+        x = pts[j, 0] * c0 + pts[j, 1] * -s0
+        y = pts[j, 0] * s0 + pts[j, 1] * c0
+        q2 += x * x + y * y
+        qx += x
+        qy += y
+    q2 /= pts.shape[0]
+    qx /= pts.shape[0]
+    qy /= pts.shape[0]
+    far2 = (DISTINCT_RMS_CELLS * res) ** 2
+    second = -1.0
+    for e in range(n_seen):
+        if (
+            seen_score[e] > second
+            and _msd(seen_r[e], seen_a[e], seen_b[e], rb, ab, bb, d_theta, res, q2, qx, qy) >= far2
+        ):
+            second = seen_score[e]
+    while second < threshold and i < n_cand and bounds[order[i]] >= threshold:
+        for c in range(i, min(i + batch, n_cand)):
+            k, s = order[c] // n_blocks, order[c] % n_blocks
+            for fa in range(blk):
+                for fb in range(blk):
+                    a, b = sa[s] + fa, sb[s] + fb
+                    if a > wc or b > wc:
+                        continue
+                    if _msd(k, a, b, rb, ab, bb, d_theta, res, q2, qx, qy) < far2:
+                        continue
+                    sc = _score(f_flat, base, n_valid, k, a * wp + b) / n
+                    if sc > second:
+                        second = sc
+        i = min(i + batch, n_cand)
+    return best, rb, ab, bb, second
+
+
+@numba.njit(cache=True, nogil=True)
+def _msd(
+    k: int,
+    a: int,
+    b: int,
+    rb: int,
+    ab: int,
+    bb: int,
+    d_theta: np.ndarray,
+    res: float,
+    q2: float,
+    qx: float,
+    qy: float,
+) -> float:
+    """Mean squared displacement (m^2) of the best pose's endpoints (mean squared norm
+    ``q2``, mean ``(qx, qy)``, relative to the prior position) from lattice pose
+    ``(rb, ab, bb)`` to ``(k, a, b)``."""
+    dth = d_theta[k] - d_theta[rb]
+    tx, ty = (b - bb) * res, (a - ab) * res
+    cth, sth = math.cos(dth), math.sin(dth)
+    rq_x = (cth - 1.0) * qx - sth * qy
+    rq_y = sth * qx + (cth - 1.0) * qy
+    return 2.0 * (1.0 - cth) * q2 + tx * tx + ty * ty + 2.0 * (tx * rq_x + ty * rq_y)
+
+
+@numba.njit(cache=True, nogil=True)
 def _olson_covariance(
     logf_flat: np.ndarray,
     base: np.ndarray,
-    valid: np.ndarray,
+    n_valid: np.ndarray,
+    n: int,
     wp: int,
-    best_rab: tuple[int, int, int],
+    best: tuple[int, int, int],
     d_theta: np.ndarray,
-    step: float,
     res: float,
+    step: float,
     wc: int,
-    kr: int,
 ) -> np.ndarray:
     """Covariance (x, y, theta in the grid frame; m^2, rad^2) of Olson's distribution
-    ``p ~ prod_j (eps + (1 - eps) F_j)`` over the lattice neighbourhood of the best pose, plus
-    the quantisation variance ``step^2 / 12`` of each search axis (so it is positive definite).
-    """
-    rb, ab, bb = best_rab
-    rs = np.arange(max(0, rb - COV_HALF_STEPS), min(2 * kr, rb + COV_HALF_STEPS) + 1)
-    sa = np.arange(max(-wc, ab - COV_HALF_CELLS), min(wc, ab + COV_HALF_CELLS) + 1)
-    sb = np.arange(max(-wc, bb - COV_HALF_CELLS), min(wc, bb + COV_HALF_CELLS) + 1)
-    ga, gb = np.meshgrid(sa, sb, indexing="ij")
-    off = (ga * wp + gb).ravel()
-    ll = _scores(logf_flat, base[rs], valid[rs], off[None, :])  # (Rn, S) log-likelihoods
-    # A point off the map scores like one far from any wall: log(eps).
-    ll += ((base.shape[1] - valid[rs].sum(axis=1)) * math.log(POINT_LIKELIHOOD_FLOOR))[:, None]
-    w = np.exp(ll - ll.max())
-    w /= w.sum()
-    th = np.broadcast_to(d_theta[rs][:, None], w.shape)
-    x = np.broadcast_to((gb.ravel() * res)[None, :], w.shape)
-    y = np.broadcast_to((ga.ravel() * res)[None, :], w.shape)
-    v = np.stack([x.ravel(), y.ravel(), th.ravel()], axis=1)  # (N, 3) lattice offsets
-    wf = w.ravel()
-    dev = v - wf @ v
-    cov = (dev * wf[:, None]).T @ dev
-    cov += np.diag([res * res / 12.0, res * res / 12.0, step * step / 12.0])
-    return np.asarray(0.5 * (cov + cov.T))
+    ``p ~ prod_j (eps + (1 - eps) F_j)`` over the lattice neighbourhood of the best pose
+    ``(rotation, row shift, column shift)`` (``COV_HALF_STEPS`` rotations and
+    ``COV_HALF_CELLS`` shifts each way, within the window ``[-wc, wc]``), plus the
+    quantisation variance ``step^2 / 12`` of each search axis (so it is positive definite).
+    ``logf_flat``: the padded ``log(eps + (1 - eps) F)``, flat; a point off the map scores
+    like one far from any wall, ``log(eps)``."""
+    rb, ab, bb = best
+    r_lo, r_hi = max(0, rb - COV_HALF_STEPS), min(d_theta.shape[0] - 1, rb + COV_HALF_STEPS)
+    a_lo, a_hi = max(-wc, ab - COV_HALF_CELLS), min(wc, ab + COV_HALF_CELLS)
+    b_lo, b_hi = max(-wc, bb - COV_HALF_CELLS), min(wc, bb + COV_HALF_CELLS)
+    log_floor = math.log(POINT_LIKELIHOOD_FLOOR)
+    ll = np.empty((r_hi - r_lo + 1) * (a_hi - a_lo + 1) * (b_hi - b_lo + 1))
+    top = -np.inf
+    e = 0
+    for k in range(r_lo, r_hi + 1):
+        off_map = (n - n_valid[k]) * log_floor
+        for a in range(a_lo, a_hi + 1):
+            for b in range(b_lo, b_hi + 1):
+                ll[e] = _score(logf_flat, base, n_valid, k, a * wp + b) + off_map
+                top = max(top, ll[e])
+                e += 1
+    # The weights exp(ll - top), their total and the weighted mean of (x, y, theta).
+    total = 0.0
+    mean = np.zeros(3)
+    e = 0
+    for k in range(r_lo, r_hi + 1):
+        for a in range(a_lo, a_hi + 1):
+            for b in range(b_lo, b_hi + 1):
+                ll[e] = math.exp(ll[e] - top)
+                total += ll[e]
+                mean[0] += ll[e] * b * res
+                mean[1] += ll[e] * a * res
+                mean[2] += ll[e] * d_theta[k]
+                e += 1
+    mean /= total
+    cov = np.zeros((3, 3))
+    dev = np.empty(3)
+    e = 0
+    for k in range(r_lo, r_hi + 1):
+        for a in range(a_lo, a_hi + 1):
+            for b in range(b_lo, b_hi + 1):
+                dev[0], dev[1], dev[2] = b * res - mean[0], a * res - mean[1], d_theta[k] - mean[2]
+                w = ll[e] / total
+                for i in range(3):
+                    for j in range(3):
+                        cov[i, j] += w * dev[i] * dev[j]
+                e += 1
+    cov[0, 0] += res * res / 12.0
+    cov[1, 1] += res * res / 12.0
+    cov[2, 2] += step * step / 12.0
+    return 0.5 * (cov + cov.T)
 
 
-def _bilinear(
-    field: np.ndarray, xy: np.ndarray, origin: tuple[float, float], res: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Field (rows, cols) interpolated bilinearly between cell centres at metric points
-    ``xy`` (n, 2) of a grid whose cell (0, 0) has its lower-left corner at ``origin``;
-    returns the values (n,) and the gradients d/dx, d/dy (n,) per metre. Zero off the grid."""
-    u = (xy[:, 0] - origin[0]) / res - 0.5  # continuous column, integers at cell centres
-    v = (xy[:, 1] - origin[1]) / res - 0.5
-    c0 = np.floor(u).astype(np.int64)
-    r0 = np.floor(v).astype(np.int64)
-    fu, fv = u - c0, v - r0
+@numba.njit(cache=True, nogil=True)
+def _field_at(
+    field: np.ndarray,
+    pts: np.ndarray,
+    pose: tuple[float, float, float],
+    origin: tuple[float, float],
+    res: float,
+    val: np.ndarray,
+    gx: np.ndarray,
+    gy: np.ndarray,
+    xy: np.ndarray,
+) -> float:
+    """``field`` (rows, cols) interpolated bilinearly between cell centres at the points
+    ``pts`` (n, 2) placed at ``pose`` (their metric positions into ``xy``), in a grid whose
+    cell (0, 0) has its lower-left corner at ``origin``: the values into ``val`` (n,), the
+    gradients d/dx, d/dy per metre into ``gx``, ``gy`` (zero off the grid); returns the
+    mean value."""
     h, w = field.shape
-    inside = (c0 >= 0) & (c0 < w - 1) & (r0 >= 0) & (r0 < h - 1)
-    c0 = np.where(inside, c0, 0)
-    r0 = np.where(inside, r0, 0)
-    f00 = field[r0, c0]
-    f01 = field[r0, c0 + 1]
-    f10 = field[r0 + 1, c0]
-    f11 = field[r0 + 1, c0 + 1]
-    val = (1 - fv) * ((1 - fu) * f00 + fu * f01) + fv * ((1 - fu) * f10 + fu * f11)
-    du = (1 - fv) * (f01 - f00) + fv * (f11 - f10)
-    dv = (1 - fu) * (f10 - f00) + fu * (f11 - f01)
-    return val * inside, du * inside / res, dv * inside / res
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    acc = 0.0
+    for j in range(pts.shape[0]):
+        x = pts[j, 0] * c + pts[j, 1] * -s + pose[0]
+        y = pts[j, 0] * s + pts[j, 1] * c + pose[1]
+        xy[j, 0], xy[j, 1] = x, y
+        u = (x - origin[0]) / res - 0.5  # continuous column, integers at cell centres
+        v = (y - origin[1]) / res - 0.5
+        fc, fr = math.floor(u), math.floor(v)
+        val[j], gx[j], gy[j] = 0.0, 0.0, 0.0
+        if not (0.0 <= fc < w - 1 and 0.0 <= fr < h - 1):
+            continue
+        c0, r0 = int(fc), int(fr)
+        fu, fv = u - fc, v - fr
+        f00, f01 = float(field[r0, c0]), float(field[r0, c0 + 1])
+        f10, f11 = float(field[r0 + 1, c0]), float(field[r0 + 1, c0 + 1])
+        val[j] = (1 - fv) * ((1 - fu) * f00 + fu * f01) + fv * ((1 - fu) * f10 + fu * f11)
+        gx[j] = ((1 - fv) * (f01 - f00) + fv * (f11 - f10)) / res
+        gy[j] = ((1 - fu) * (f10 - f00) + fu * (f11 - f01)) / res
+        acc += val[j]
+    return acc / pts.shape[0]
 
 
+@numba.njit(cache=True, nogil=True)
 def _refine(
     field: np.ndarray,
     pts: np.ndarray,
-    start: gtsam.Pose2,
+    start: tuple[float, float, float],
     origin: tuple[float, float],
     res: float,
     step: float,
-) -> gtsam.Pose2:
-    """Sub-cell refinement of the lattice optimum: Gauss-Newton on ``sum_j (1 - F(T p_j))^2``
-    with the bilinearly interpolated field (as in Hector SLAM), over ``(x, y, theta)`` in the
-    grid frame. Returns the iterate with the best interpolated score (``start`` if none is
-    better) among those within ``REFINE_MAX_STEPS`` lattice steps of ``start`` on every axis
-    (the lattice optimum can be a step off the continuous one: the map and the lookups are
-    quantised)."""
-    homog = np.hstack([pts, np.ones((pts.shape[0], 1))])
-
-    def evaluate(p: gtsam.Pose2) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        xy = homog @ p.matrix()[:2, :].T
-        val, gx, gy = _bilinear(field, xy, origin, res)
-        return xy, val, gx, gy
-
-    xy, val, gx, gy = evaluate(start)
-    best_score, best_pose = float(val.mean()), start
+) -> tuple[float, float, float]:
+    """Sub-cell refinement of the lattice optimum ``start`` ``(x, y, theta)``: Gauss-Newton on
+    ``sum_j (1 - F(T p_j))^2`` with the bilinearly interpolated field (as in Hector SLAM),
+    over ``(x, y, theta)`` in the grid frame. Returns the iterate with the best interpolated
+    score (``start`` if none is better) among those within ``REFINE_MAX_STEPS`` lattice steps
+    of ``start`` on every axis (the lattice optimum can be a step off the continuous one: the
+    map and the lookups are quantised)."""
+    n = pts.shape[0]
+    val, gx, gy = np.empty(n), np.empty(n), np.empty(n)
+    xy = np.empty((n, 2))
+    best_score = _field_at(field, pts, start, origin, res, val, gx, gy, xy)
+    best = start
     pose = start
+    h = np.empty((3, 3))
+    g = np.empty(3)
     for _ in range(REFINE_ITERATIONS):
-        # d(world point)/d(theta) = [-(y - ty), x - tx]
-        j_th = -gx * (xy[:, 1] - pose.y()) + gy * (xy[:, 0] - pose.x())
-        jac = -np.stack([gx, gy, j_th], axis=1)  # d(1 - F)/d(x, y, theta)
-        h = jac.T @ jac
-        h += np.diag(np.diag(h)) * 1e-3 + np.eye(3) * 1e-9
-        delta = -np.linalg.solve(h, jac.T @ (1.0 - val))
-        pose = gtsam.Pose2(pose.x() + delta[0], pose.y() + delta[1], pose.theta() + delta[2])
+        for i in range(3):
+            g[i] = 0.0
+            for j in range(3):
+                h[i, j] = 0.0
+        for j in range(n):
+            # d(1 - F)/d(x, y, theta); d(world point)/d(theta) = [-(y - ty), x - tx]
+            j0 = -gx[j]
+            j1 = -gy[j]
+            j2 = -(-gx[j] * (xy[j, 1] - pose[1]) + gy[j] * (xy[j, 0] - pose[0]))
+            r = 1.0 - val[j]
+            h[0, 0] += j0 * j0
+            h[0, 1] += j0 * j1
+            h[0, 2] += j0 * j2
+            h[1, 1] += j1 * j1
+            h[1, 2] += j1 * j2
+            h[2, 2] += j2 * j2
+            g[0] += j0 * r
+            g[1] += j1 * r
+            g[2] += j2 * r
+        h[1, 0], h[2, 0], h[2, 1] = h[0, 1], h[0, 2], h[1, 2]
+        for i in range(3):
+            h[i, i] += h[i, i] * 1e-3 + 1e-9
+        delta = -np.linalg.solve(h, g)
+        pose = (pose[0] + delta[0], pose[1] + delta[1], pose[2] + delta[2])
+        turn = pose[2] - start[2]
         if (
-            abs(pose.x() - start.x()) > REFINE_MAX_STEPS * res
-            or abs(pose.y() - start.y()) > REFINE_MAX_STEPS * res
-            or abs(start.between(pose).theta()) > REFINE_MAX_STEPS * step
+            abs(pose[0] - start[0]) > REFINE_MAX_STEPS * res
+            or abs(pose[1] - start[1]) > REFINE_MAX_STEPS * res
+            or abs(math.atan2(math.sin(turn), math.cos(turn))) > REFINE_MAX_STEPS * step
         ):
             break  # left the lattice optimum's basin: keep the best so far
-        xy, val, gx, gy = evaluate(pose)
-        score = float(val.mean())
+        score = _field_at(field, pts, pose, origin, res, val, gx, gy, xy)
         if score > best_score:
-            best_score, best_pose = score, pose
-        if np.max(np.abs(delta[:2])) < 1e-3 * res and abs(delta[2]) < 1e-3 * step:
+            best_score, best = score, pose
+        if max(abs(delta[0]), abs(delta[1])) < 1e-3 * res and abs(delta[2]) < 1e-3 * step:
             break
-    return best_pose
+    return best
