@@ -48,10 +48,66 @@ def _bench_world(size: int = 400, resolution: float = 0.1, seed: int = 0) -> np.
     return occ
 
 
+@dataclass(frozen=True, eq=False)
+class SlamInputs:
+    """Two scans of a cluttered room a few centimetres and a degree apart, and the local map
+    of the first, as the SLAM front end meets them at an arrival."""
+
+    points: np.ndarray
+    """(n, 2) endpoints of the second scan, metres, in its robot frame."""
+    reference: np.ndarray
+    """(m, 2) endpoints of the first scan, metres, in its robot frame."""
+    guess: gtsam.Pose2
+    """The wheel odometry's relative pose: the true one off by 2 cm and 0.3 degrees."""
+    grid: OccupancyGrid
+    """The first scan's local map, in the frame of the first pose (as a node's map)."""
+    window: tuple[float, float]
+    """The correlative search window ``(xy_m, theta_rad)`` the default config gives for the
+    odometry covariance of a 1 m leg."""
+
+
+def slam_inputs() -> SlamInputs:
+    """The :class:`SlamInputs` of a ``hall`` world from ``worldgen`` (seed 0, 10 x 8 m:
+    pillars, furniture, alcoves; every beam hits), ray-cast with 360 beams and the default
+    range noise (seeded), the second pose 4 cm / -3 cm / 1 degree from the world's first
+    start."""
+    from explore_slam.config import MotionConfig, SlamConfig
+    from explore_slam.sim.lidar import Lidar
+    from explore_slam.slam.odometry import leg_covariance
+    from explore_slam.slam.scan_match import window_from_covariance
+    from explore_slam.strategies.base import integrate
+    from explore_slam.worldgen import generate
+
+    world = generate("hall", 0, 10.0, 8.0)
+    sensor = SensorConfig()
+    lidar = Lidar(sensor)
+    rng = np.random.default_rng(0)
+    a = gtsam.Pose2(*world.start_pose(1))
+    rel = gtsam.Pose2(0.04, -0.03, np.radians(1.0))
+    first = lidar.scan(world, a, rng)
+    second = lidar.scan(world, a.compose(rel), rng)
+    res = world.resolution
+    frame = GridFrame.around((0.0, 0.0), sensor.max_range_m + 2 * res, res)
+    grid = OccupancyGrid.empty(frame, GridConfig())
+    integrate(grid, gtsam.Pose2(), first, GridConfig())
+    cov = leg_covariance(gtsam.Pose2(), np.array([[1.0, 0.0]]), MotionConfig())
+    return SlamInputs(
+        points=second.points(),
+        reference=first.points(),
+        guess=rel.compose(gtsam.Pose2(0.02, -0.01, np.radians(0.3))),
+        grid=grid,
+        window=window_from_covariance(cov, SlamConfig()),
+    )
+
+
 def kernel_medians(repeats: int = 200) -> dict[str, tuple[float, float]]:
-    """``{kernel: (median ms, target ms)}`` for the per-step kernels on 400x400 grids."""
+    """``{kernel: (median ms, target ms)}`` for the per-step kernels on 400x400 grids, and
+    the SLAM front end's registrations on :func:`slam_inputs`."""
+    from explore_slam.config import SlamConfig
     from explore_slam.frontier import detect_frontiers
     from explore_slam.sim.lidar import Lidar, cast_rays
+    from explore_slam.slam.icp import register
+    from explore_slam.slam.scan_match import match_scan
     from explore_slam.world import World
 
     res = 0.1
@@ -90,6 +146,29 @@ def kernel_medians(repeats: int = 200) -> dict[str, tuple[float, float]]:
         ),
         2.0,
     )
+    slam = slam_inputs()
+    scfg = SlamConfig()
+    # The reference as raw endpoints, as a laser-odometry step registers them (its search
+    # index and normals built in the call).
+    out["ICP registration, 360 beams"] = (
+        _median_ms(
+            lambda: register(
+                slam.points,
+                slam.reference,
+                slam.guess,
+                scfg.icp_max_distance_m,
+                sensor.range_sigma_m,
+            ),
+            repeats,
+        ),
+        1.0,
+    )
+    out["correlative match, 360 beams"] = (
+        _median_ms(
+            lambda: match_scan(slam.points, slam.grid, slam.guess, *slam.window, scfg), repeats
+        ),
+        2.0,
+    )
     return out
 
 
@@ -98,7 +177,8 @@ _warm = False
 
 
 def warm_up() -> float:
-    """Run both planners for a few steps on ``tiny`` once per process; returns seconds spent.
+    """Run ICP and a correlative match once (:func:`slam_inputs`) and both planners for a few
+    steps on ``tiny``, once per process; returns seconds spent.
 
     The first call of each numba kernel in a process loads (or compiles) it, which would
     otherwise land inside the first decision step of the first run (up to seconds) and
@@ -110,9 +190,15 @@ def warm_up() -> float:
     _warm = True
     t0 = time.perf_counter()
     try:
-        from explore_slam.config import build_config
+        from explore_slam.config import SlamConfig, build_config
         from explore_slam.experiment import run
+        from explore_slam.slam.icp import register
+        from explore_slam.slam.scan_match import match_scan
 
+        # A few steps on tiny need not register or match anything.
+        slam = slam_inputs()
+        register(slam.points, slam.reference, slam.guess, 0.3, 0.01)
+        match_scan(slam.points, slam.grid, slam.guess, *slam.window, SlamConfig())
         for planner in ("dfs", "sf"):
             cfg = build_config(
                 None, ["explorer.max_steps=3"], world="tiny", planner=planner, start=1
