@@ -114,6 +114,11 @@ def _refuse_own_sets(verb: str, sets: list[str] | None, own: dict[str, str]) -> 
         raise ConfigError(f"--set {item.strip()} conflicts with {verb}, which always uses {by}")
 
 
+def _number_text(value: Any, fmt: str) -> str:
+    """``value`` formatted, or ``n/a`` where a metric is undefined (``None`` in result.json)."""
+    return "n/a" if value is None else format(value, fmt)
+
+
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING,
@@ -272,7 +277,13 @@ def _print_summary(result: dict[str, Any], out: Path | None) -> None:
             f"{result['travel_distance_m']:.1f} m = {result['travel_distance_cells']:.0f} cells",
         ),
         ("coverage", f"{result['coverage']:.4f}"),
-        ("map accuracy", f"{result['map_accuracy']:.4f}"),
+        (
+            "map accuracy (all / occupied / free)",
+            " / ".join(
+                _number_text(result.get(k), ".4f")
+                for k in ("map_accuracy", "map_accuracy_occupied", "map_accuracy_free")
+            ),
+        ),
         (
             "ATE (SLAM / odometry)",
             f"{result['ate_rmse_m']:.3f} / {result['odometry_ate_rmse_m']:.3f} m",

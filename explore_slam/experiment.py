@@ -30,7 +30,7 @@ from explore_slam.errors import RunFolderError
 from explore_slam.explorer import Explorer, Observer, Outcome, Step
 from explore_slam.files import atomic_write
 from explore_slam.grid import FREE, OCCUPIED, UNKNOWN
-from explore_slam.metrics import SeenMap, ate_rmse, map_accuracy, time_stats
+from explore_slam.metrics import SeenMap, ate_rmse, finite_or_none, map_accuracies, time_stats
 from explore_slam.sim.simulation import Simulation
 from explore_slam.strategies.base import Strategy
 from explore_slam.strategies.local_tree import LocalTreeStrategy
@@ -206,7 +206,8 @@ def run(
         "coverage": metrics.seen.coverage(),
         "reachable_free_cells": int(reachable.sum()),
         "unreachable_free_cells": int((world.free & ~reachable).sum()),
-        "map_accuracy": map_accuracy(tri, world.occupied),
+        # map_accuracy, map_accuracy_occupied, map_accuracy_free: null where undefined
+        **{k: finite_or_none(v) for k, v in map_accuracies(tri, world.occupied).items()},
         "ate_rmse_m": ate_rmse(est[:n], true_poses[:n]),
         "odometry_ate_rmse_m": ate_rmse(odo[:n], true_poses[:n]),
         "contacts": sim.contacts,

@@ -47,22 +47,55 @@ class SeenMap:
         return float((self.grid.known_mask() & self.reachable).sum()) / self.n_reachable
 
 
-def map_accuracy(estimated: np.ndarray, occupied_truth: np.ndarray) -> float:
-    """Fraction of the cells known in the estimated map that agree with the ground truth.
+def map_accuracies(estimated: np.ndarray, occupied_truth: np.ndarray) -> dict[str, float]:
+    """Agreement of the estimated map with the ground truth, overall and per estimated state.
 
     ``estimated`` is a tri-state grid (grid.UNKNOWN/FREE/OCCUPIED) aligned cell for cell
-    with the world (``occupied_truth``, True = obstacle); 1.0 when nothing is known.
+    with the world; ``occupied_truth`` is the world's obstacle mask (bool, True = obstacle,
+    unknown pixels of the world included), of the same shape. With ``O`` the cells the
+    estimate calls occupied and ``F`` those it calls free (unknown cells count nowhere):
+
+    - ``map_accuracy``: cells of ``O`` that are obstacles plus cells of ``F`` that are not,
+      over ``|O| + |F|`` (the paper-style figure: the fraction of known cells that are right);
+    - ``map_accuracy_occupied``: cells of ``O`` that are obstacles, over ``|O|`` (how far an
+      estimated wall can be trusted);
+    - ``map_accuracy_free``: cells of ``F`` that are not obstacles, over ``|F|`` (how far
+      estimated free space can be trusted).
+
+    Each is in 0..1, or NaN when its denominator is zero (nothing known, or no cell of that
+    state): an empty map is not a perfect one. Because free cells far outnumber occupied
+    ones, ``map_accuracy`` stays high when walls are smeared; ``map_accuracy_occupied``
+    does not. Raises ``ValueError`` when the shapes differ.
     """
     if estimated.shape != occupied_truth.shape:
         raise ValueError(f"shapes differ: {estimated.shape} vs {occupied_truth.shape}")
+    truth = occupied_truth.astype(bool)
     est_occ = estimated == OCCUPIED
     est_free = estimated == FREE
-    known = est_occ | est_free
-    n = int(known.sum())
-    if n == 0:
-        return 1.0
-    agree = (est_occ & occupied_truth) | (est_free & ~occupied_truth)
-    return float(agree.sum()) / n
+    n_occ, n_free = int(est_occ.sum()), int(est_free.sum())
+    right_occ = int((est_occ & truth).sum())
+    right_free = int((est_free & ~truth).sum())
+    return {
+        "map_accuracy": _ratio(right_occ + right_free, n_occ + n_free),
+        "map_accuracy_occupied": _ratio(right_occ, n_occ),
+        "map_accuracy_free": _ratio(right_free, n_free),
+    }
+
+
+def map_accuracy(estimated: np.ndarray, occupied_truth: np.ndarray) -> float:
+    """The ``map_accuracy`` of :func:`map_accuracies`: known cells that agree with the ground
+    truth over all known cells; NaN when nothing is known."""
+    return map_accuracies(estimated, occupied_truth)["map_accuracy"]
+
+
+def _ratio(num: int, den: int) -> float:
+    return num / den if den else math.nan
+
+
+def finite_or_none(value: float) -> float | None:
+    """``value``, or ``None`` for NaN or infinity: what ``result.json`` holds (JSON ``null``;
+    ``json.dumps`` would otherwise write ``NaN``, which is not JSON)."""
+    return value if math.isfinite(value) else None
 
 
 def ate_rmse(estimated: Sequence[gtsam.Pose2], true: Sequence[gtsam.Pose2]) -> float:

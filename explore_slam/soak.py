@@ -142,7 +142,7 @@ def run_task(task: SoakTask) -> SoakRun:
         status=str(r["status"]),
         reason=str(r["reason"]),
         coverage=float(r["coverage"]),
-        map_accuracy=float(r["map_accuracy"]),
+        map_accuracy=r["map_accuracy"],  # None where undefined (nothing known)
         n_steps=int(r["n_steps"]),
         n_nodes=int(r["n_nodes"]),
         travel_distance_m=float(r["travel_distance_m"]),

@@ -582,6 +582,8 @@ _TABLE_ROWS: tuple[tuple[str, str, str, bool], ...] = (
     ("Avg. time (ms)", "decision_time_s.mean", "ms", False),
     ("Coverage", "coverage", "{:.3f}", False),
     ("Map accuracy", "map_accuracy", "{:.3f}", False),
+    ("Map accuracy, occupied", "map_accuracy_occupied", "{:.3f}", False),
+    ("Map accuracy, free", "map_accuracy_free", "{:.3f}", False),
     ("ATE RMSE (m)", "ate_rmse_m", "{:.3f}", False),
 )
 #: Starts per table block; the paper's Table 2 shows 14 starts as two blocks of 7.

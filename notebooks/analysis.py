@@ -269,11 +269,13 @@ if plt is not None and both:
     for ax, key, label in zip(
         axes, ("ate_rmse_m", "map_accuracy"), ("ATE RMSE (m)", "map accuracy"), strict=True
     ):
+        # A metric may be undefined (None: e.g. map accuracy of an empty map): no point.
+        defined = [v for v in both if v["sf"][key] is not None and v["dfs"][key] is not None]
         for world in worlds:
-            pts = [(v["sf"][key], v["dfs"][key]) for v in both if v["dfs"]["world"] == world]
+            pts = [(v["sf"][key], v["dfs"][key]) for v in defined if v["dfs"]["world"] == world]
             ax.scatter([a for a, _ in pts], [b for _, b in pts], label=world, s=18)
-        lo = min(min(v["sf"][key], v["dfs"][key]) for v in both)
-        hi = max(max(v["sf"][key], v["dfs"][key]) for v in both)
+        lo = min((min(v["sf"][key], v["dfs"][key]) for v in defined), default=0.0)
+        hi = max((max(v["sf"][key], v["dfs"][key]) for v in defined), default=1.0)
         ax.plot([lo, hi], [lo, hi], color="grey", lw=0.8)
         ax.set(xlabel=f"SF {label}", ylabel=f"DFS {label}")
         ax.legend()

@@ -35,6 +35,8 @@ RESULT_KEYS = {
     "travel_distance_m",
     "coverage",
     "map_accuracy",
+    "map_accuracy_occupied",
+    "map_accuracy_free",
     "ate_rmse_m",
     "odometry_ate_rmse_m",
     "decision_time_s",
