@@ -21,6 +21,7 @@ import numpy as np
 from explore_slam.config import FrontierConfig, GridConfig, SensorConfig
 from explore_slam.errors import ConfigError
 from explore_slam.grid import GridFrame, OccupancyGrid
+from explore_slam.runner import mp_context, warm_up
 
 log = logging.getLogger(__name__)
 
@@ -91,36 +92,6 @@ def kernel_medians(repeats: int = 200) -> dict[str, tuple[float, float]]:
         2.0,
     )
     return out
-
-
-# ------------------------------------------------------------------- warm-up
-_warm = False
-
-
-def warm_up() -> float:
-    """Run both planners for a few steps on ``tiny`` once per process; returns seconds spent.
-
-    The first call of each numba kernel in a process loads (or compiles) it, which would
-    otherwise land inside the first decision step of the first run (up to seconds) and
-    inflate its max decision time. Later calls return 0 at once. Never raises.
-    """
-    global _warm
-    if _warm:
-        return 0.0
-    _warm = True
-    t0 = time.perf_counter()
-    try:
-        from explore_slam.config import build_config
-        from explore_slam.experiment import run
-
-        for planner in ("dfs", "sf"):
-            cfg = build_config(
-                None, ["explorer.max_steps=3"], world="tiny", planner=planner, start=1
-            )
-            run(cfg)
-    except Exception:  # a warm-up is an optimisation only
-        log.warning("warm-up failed", exc_info=True)
-    return time.perf_counter() - t0
 
 
 # ------------------------------------------------------------- scaling benchmark
@@ -284,9 +255,7 @@ def scaling_benchmark(
     scaling_config(cases[0])  # a bad --set fails here, before any process starts
     notify = on_progress or (lambda kind, payload: None)
     records: list[dict[str, Any]] = []
-    from explore_slam.sweep import _mp_context
-
-    ctx = _mp_context()
+    ctx = mp_context("explore_slam.bench")
     with ctx.Manager() as manager:
         queue = manager.Queue()
         # One fresh worker per case, so each case's peak memory is its own.

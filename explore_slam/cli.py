@@ -185,7 +185,7 @@ def run(
     if save is not None and save.suffix != ".rrd":
         raise ConfigError(f"--save expects a FILE.rrd path, got '{save}'")
     w = load_world(cfg.world)
-    from explore_slam.bench import warm_up
+    from explore_slam.runner import warm_up
 
     warm_up()  # load the compiled kernels now, not inside the first decision step
     observers: list[Any] = []

@@ -13,7 +13,7 @@ seed0 + n_worlds - 1``, from the world's first start, with the world seed as the
 Workers are spawned ``multiprocessing`` processes with one pipe each, not a
 ``concurrent.futures`` pool: a pool cannot stop one task without breaking the whole pool,
 whereas a worker here can be killed on its own. A worker warms the numba kernels up
-(:func:`explore_slam.bench.warm_up`) before it takes its first run, outside the guard.
+(:func:`explore_slam.runner.warm_up`) before it takes its first run, outside the guard.
 
 This module prints nothing; progress goes to the ``on_run`` callback, tables to the CLI.
 """
@@ -235,7 +235,7 @@ def _worker_main(conn: Connection, runner: Callable[[SoakTask], SoakRun], warm: 
     """A worker: warm up, say ``ready``, then run each task received until ``None``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides on Ctrl-C
     if warm:
-        from explore_slam.bench import warm_up
+        from explore_slam.runner import warm_up
 
         warm_up()
     conn.send(("ready",))
@@ -314,7 +314,7 @@ def soak(
     strings for every run. ``on_run(run, done, total)`` is called in this process after
     each run. ``runner`` executes one task in a worker (a picklable module-level function;
     tests pass faulty ones); ``warm`` warms each worker's numba kernels up before its first
-    task (outside the guard; :func:`explore_slam.bench.warm_up`). Raises :class:`ConfigError`
+    task (outside the guard; :func:`explore_slam.runner.warm_up`). Raises :class:`ConfigError`
     on bad arguments, before any process starts; a crash or hang of a run never raises.
     """
     from explore_slam.config import build_config

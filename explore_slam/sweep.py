@@ -372,14 +372,14 @@ def folder_row(task_row: dict[str, Any], folder: str | Path) -> dict[str, Any] |
 def execute_run(task: RunTask) -> dict[str, Any]:
     """Run one task into its folder and return its row; the function every engine executes.
 
-    The first call in a process warms the kernels up (:func:`explore_slam.bench.warm_up`).
+    The first call in a process warms the kernels up (:func:`explore_slam.runner.warm_up`).
     A folder that already holds a valid ``result.json`` is left alone. Anything else in the
     folder (a half-written run, an old error) is cleared first. An exception from the run is
     written to ``error.txt`` (the traceback) and returned as a row with status ``error``.
     """
     from explore_slam import experiment
-    from explore_slam.bench import warm_up
     from explore_slam.config import parse_config
+    from explore_slam.runner import warm_up
 
     folder = Path(task.folder)
     row = task.key_row()
@@ -729,27 +729,16 @@ def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _mp_context() -> Any:
-    """``forkserver`` with the experiment modules preloaded (workers start with gtsam, numba
-    and cv2 imported, and no fork of a process that has threads, such as a progress bar's
-    or a Jupyter kernel's); ``spawn`` where there is no forkserver."""
-    import multiprocessing
-
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["explore_slam.experiment", "explore_slam.sweep"])
-        return ctx
-    return multiprocessing.get_context("spawn")
-
-
 class _LocalEngine:
-    """``ProcessPoolExecutor`` of ``jobs`` workers (see :func:`_mp_context`)."""
+    """``ProcessPoolExecutor`` of ``jobs`` workers (see :func:`explore_slam.runner.mp_context`)."""
 
     def __init__(self, jobs: int):
         from concurrent.futures import ProcessPoolExecutor
 
         self.jobs = jobs
-        ctx = _mp_context()
+        from explore_slam.runner import mp_context
+
+        ctx = mp_context("explore_slam.sweep")
         self._make = lambda: ProcessPoolExecutor(
             max_workers=jobs, mp_context=ctx, initializer=_worker_init
         )

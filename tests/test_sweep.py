@@ -332,3 +332,21 @@ def test_scaling_budgets_and_median_ratios() -> None:
         ("sf", 4),
     ]
     assert [r["median_ratio"] for r in out] == pytest.approx([1.0, 1.5, 1.0, 5.0])
+
+
+def test_many_runs_modules_do_not_import_each_other() -> None:
+    """sweep, bench and soak are siblings (DESIGN.md's layers): what they share lives below
+    them (``explore_slam.runner``), so none imports another, not even inside a function."""
+    import ast
+
+    siblings = {"explore_slam.sweep", "explore_slam.bench", "explore_slam.soak"}
+    for mod in sorted(siblings):
+        path = REPO / (mod.replace(".", "/") + ".py")
+        imported: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                imported.add(node.module)
+                imported.update(f"{node.module}.{a.name}" for a in node.names)
+        assert not (imported & (siblings - {mod})), f"{mod} imports {imported & siblings}"
