@@ -127,6 +127,17 @@ def _setup_logging(verbose: bool) -> None:
     )
 
 
+def _dask_logging(verbose: bool) -> None:
+    """Dask's loggers follow ``-v`` like ours: importing ``distributed`` sets its loggers to
+    INFO, and with our handler on the root logger its scheduler and nanny lines would
+    reach stderr even under ``-q``. Without ``distributed`` the sweep says what to install."""
+    try:
+        import distributed  # noqa: F401  (imported for its logging set-up, then overruled)
+    except ImportError:
+        return
+    logging.getLogger("distributed").setLevel(logging.INFO if verbose else logging.WARNING)
+
+
 # ---------------------------------------------------------------------- run
 @app.command()
 def run(
@@ -397,6 +408,8 @@ def sweep(
     from explore_slam.sweep import sweep as run_sweep
 
     _setup_logging(verbose)
+    if engine == "dask":
+        _dask_logging(verbose)
     _refuse_own_sets("sweep", sets, SWEEP_OWN_KEYS)
     if noise not in ("default", "off"):
         raise ConfigError(f"--noise expects default or off, got '{noise}'")

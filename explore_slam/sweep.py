@@ -803,7 +803,10 @@ class _DaskEngine:
                 processes=True,
                 host="127.0.0.1",
                 dashboard_address=None,
-                silence_logs=logging.ERROR,
+                # The scheduler's HTTP server (health routes) on a free port: the default
+                # 8787 is taken by any other cluster on the machine, and Dask warns then.
+                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                silence_logs=logging.ERROR,  # the worker processes' own log lines
             )
             self.client = distributed.Client(self.cluster)
             self._slots = jobs

@@ -297,6 +297,34 @@ def test_dask_local_cluster(tmp_path: Path) -> None:
     assert again.ok and again.n_run == 0
 
 
+def test_quiet_dask_sweep_prints_no_dask_log_lines(tmp_path: Path) -> None:
+    """``-q`` with ``--engine dask``: the summary lines only, none of Dask's INFO lines, and
+    no warning about the dashboard port while another process holds Dask's default 8787."""
+    pytest.importorskip("distributed")
+    import socket
+
+    out = tmp_path / "quiet"
+    args = ["sweep", "--world", "tiny", "--starts", "1", "--planners", "dfs", "--seeds", "0"]
+    args += ["--engine", "dask", "-j", "1", "-q", "--set", "explorer.max_steps=5"]
+    with socket.socket() as busy:
+        try:
+            busy.bind(("127.0.0.1", 8787))
+            busy.listen()
+        except OSError:
+            pass  # in use already: the case to test either way
+        proc = subprocess.run(
+            [*CLI, *args, "--out", str(out)],
+            env=_env(),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == "", proc.stderr
+    assert "INFO" not in proc.stdout and "distributed" not in proc.stdout
+    assert "1 of 1 runs finished" in proc.stdout
+
+
 def test_dask_missing_is_one_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "distributed", None)  # import fails
     out = tmp_path / "nodask"
