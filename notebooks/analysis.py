@@ -20,18 +20,21 @@
 # (Figs. 11 and 12), then coverage against travel distance, trajectory error and map
 # accuracy, and one run replayed in Rerun.
 #
-# Make the sweep from the repository root (about a minute on two cores with one seed):
+# Make the sweep from the repository root (a few minutes on two cores), the same
+# commands as the README's:
 #
 # ```
-# explore-slam sweep --world corridor,hall --starts all --planners dfs,sf --seeds 0 \
+# explore-slam sweep --world corridor,hall --starts all --planners dfs,sf --seeds 0-2 \
 #     --jobs 2 --out sweeps/paper
 # explore-slam run --world corridor --start 1 --planner dfs --save sweeps/paper/run.rrd
 # ```
 #
-# `EXPLORE_SLAM_SWEEP` names another sweep folder, `EXPLORE_SLAM_RRD` another recording
-# (relative paths are taken from the notebook's folder). Optional: matplotlib for the
-# figures, pandas for data frames, rerun-notebook for the viewer
-# (`pip install 'explore-slam[notebook]'`).
+# `EXPLORE_SLAM_SWEEP` names another sweep folder (default `sweeps/paper`),
+# `EXPLORE_SLAM_RRD` another recording (default `run.rrd` in the sweep folder). A relative
+# path is taken from the repository root (the folder with `pyproject.toml` at or above
+# the notebook's), wherever Jupyter was started; an absolute one
+# (`EXPLORE_SLAM_SWEEP=$PWD/sweeps/paper`) as it is. Optional: matplotlib for the figures,
+# pandas for data frames, rerun-notebook for the viewer (`pip install -e ".[notebook]"`).
 
 # %%
 import importlib.util
@@ -42,7 +45,19 @@ from IPython.display import Markdown, display
 
 from explore_slam.sweep import load_results, load_steps, summary_markdown
 
-SWEEP = Path(os.environ.get("EXPLORE_SLAM_SWEEP", "../sweeps/paper"))
+
+def repo_root(start: Path) -> Path:
+    """The repository root: the folder at or above ``start`` holding ``pyproject.toml`` and
+    ``notebooks/`` (Jupyter runs a notebook in its own folder), else ``start``."""
+    for d in (start, *start.parents):
+        if (d / "pyproject.toml").is_file() and (d / "notebooks").is_dir():
+            return d
+    return start
+
+
+ROOT = repo_root(Path.cwd().resolve())
+# An absolute path replaces ROOT in the join.
+SWEEP = (ROOT / Path(os.environ.get("EXPLORE_SLAM_SWEEP", "sweeps/paper")).expanduser()).resolve()
 if not (SWEEP / "runs").is_dir():
     raise FileNotFoundError(
         f"no sweep in {SWEEP}: run `explore-slam sweep ... --out {SWEEP}` "
@@ -290,7 +305,9 @@ if plt is not None and both:
 # `rerun-notebook` is missing.
 
 # %%
-RRD = Path(os.environ.get("EXPLORE_SLAM_RRD", str(SWEEP / "run.rrd")))
+RRD = (
+    ROOT / Path(os.environ.get("EXPLORE_SLAM_RRD", str(SWEEP / "run.rrd"))).expanduser()
+).resolve()
 if not RRD.is_file():
     print(f"no recording at {RRD}: make one with `explore-slam run ... --save {RRD}`")
 elif importlib.util.find_spec("rerun_notebook") is None:

@@ -65,10 +65,15 @@ def test_notebook_runs_headless_on_a_small_sweep(
     for key in ("PYTHONPATH", "EXPLORE_SLAM_SWEEP", "EXPLORE_SLAM_RRD", "MPLBACKEND"):
         monkeypatch.delenv(key, raising=False)
     monkeypatch.setenv("PYTHONPATH", env["PYTHONPATH"])
-    monkeypatch.setenv("EXPLORE_SLAM_SWEEP", str(out))
+    # As the README says: a path relative to the repository root, the kernel in the
+    # notebook's own folder (as Jupyter runs it).
+    monkeypatch.setenv("EXPLORE_SLAM_SWEEP", os.path.relpath(out, REPO))
     nb = nbformat.read(NOTEBOOK, as_version=4)
     client = nbclient.NotebookClient(
-        nb, timeout=240, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
+        nb,
+        timeout=240,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(NOTEBOOK.parent)}},
     )
     client.execute()  # raises CellExecutionError on any failing cell
     outs = _outputs(nb)
