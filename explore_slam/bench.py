@@ -21,6 +21,7 @@ import numpy as np
 from explore_slam.config import FrontierConfig, GridConfig, SensorConfig
 from explore_slam.errors import ConfigError
 from explore_slam.grid import GridFrame, OccupancyGrid
+from explore_slam.runner import mp_context, slam_inputs, warm_up
 
 log = logging.getLogger(__name__)
 
@@ -46,58 +47,6 @@ def _bench_world(size: int = 400, resolution: float = 0.1, seed: int = 0) -> np.
         occ[r : r + 4, c : c + 4] = True
     occ[size // 2 - 8 : size // 2 + 8, size // 2 - 8 : size // 2 + 8] = False
     return occ
-
-
-@dataclass(frozen=True, eq=False)
-class SlamInputs:
-    """Two scans of a cluttered room a few centimetres and a degree apart, and the local map
-    of the first, as the SLAM front end meets them at an arrival."""
-
-    points: np.ndarray
-    """(n, 2) endpoints of the second scan, metres, in its robot frame."""
-    reference: np.ndarray
-    """(m, 2) endpoints of the first scan, metres, in its robot frame."""
-    guess: gtsam.Pose2
-    """The wheel odometry's relative pose: the true one off by 2 cm and 0.3 degrees."""
-    grid: OccupancyGrid
-    """The first scan's local map, in the frame of the first pose (as a node's map)."""
-    window: tuple[float, float]
-    """The correlative search window ``(xy_m, theta_rad)`` the default config gives for the
-    odometry covariance of a 1 m leg."""
-
-
-def slam_inputs() -> SlamInputs:
-    """The :class:`SlamInputs` of a ``hall`` world from ``worldgen`` (seed 0, 10 x 8 m:
-    pillars, furniture, alcoves; every beam hits), ray-cast with 360 beams and the default
-    range noise (seeded), the second pose 4 cm / -3 cm / 1 degree from the world's first
-    start."""
-    from explore_slam.config import MotionConfig, SlamConfig
-    from explore_slam.sim.lidar import Lidar
-    from explore_slam.slam.odometry import leg_covariance
-    from explore_slam.slam.scan_match import window_from_covariance
-    from explore_slam.strategies.base import integrate
-    from explore_slam.worldgen import generate
-
-    world = generate("hall", 0, 10.0, 8.0)
-    sensor = SensorConfig()
-    lidar = Lidar(sensor)
-    rng = np.random.default_rng(0)
-    a = gtsam.Pose2(*world.start_pose(1))
-    rel = gtsam.Pose2(0.04, -0.03, np.radians(1.0))
-    first = lidar.scan(world, a, rng)
-    second = lidar.scan(world, a.compose(rel), rng)
-    res = world.resolution
-    frame = GridFrame.around((0.0, 0.0), sensor.max_range_m + 2 * res, res)
-    grid = OccupancyGrid.empty(frame, GridConfig())
-    integrate(grid, gtsam.Pose2(), first, GridConfig())
-    cov = leg_covariance(gtsam.Pose2(), np.array([[1.0, 0.0]]), MotionConfig())
-    return SlamInputs(
-        points=second.points(),
-        reference=first.points(),
-        guess=rel.compose(gtsam.Pose2(0.02, -0.01, np.radians(0.3))),
-        grid=grid,
-        window=window_from_covariance(cov, SlamConfig()),
-    )
 
 
 def kernel_medians(repeats: int = 200) -> dict[str, tuple[float, float]]:
@@ -170,43 +119,6 @@ def kernel_medians(repeats: int = 200) -> dict[str, tuple[float, float]]:
         2.0,
     )
     return out
-
-
-# ------------------------------------------------------------------- warm-up
-_warm = False
-
-
-def warm_up() -> float:
-    """Run ICP and a correlative match once (:func:`slam_inputs`) and both planners for a few
-    steps on ``tiny``, once per process; returns seconds spent.
-
-    The first call of each numba kernel in a process loads (or compiles) it, which would
-    otherwise land inside the first decision step of the first run (up to seconds) and
-    inflate its max decision time. Later calls return 0 at once. Never raises.
-    """
-    global _warm
-    if _warm:
-        return 0.0
-    _warm = True
-    t0 = time.perf_counter()
-    try:
-        from explore_slam.config import SlamConfig, build_config
-        from explore_slam.experiment import run
-        from explore_slam.slam.icp import register
-        from explore_slam.slam.scan_match import match_scan
-
-        # A few steps on tiny need not register or match anything.
-        slam = slam_inputs()
-        register(slam.points, slam.reference, slam.guess, 0.3, 0.01)
-        match_scan(slam.points, slam.grid, slam.guess, *slam.window, SlamConfig())
-        for planner in ("dfs", "sf"):
-            cfg = build_config(
-                None, ["explorer.max_steps=3"], world="tiny", planner=planner, start=1
-            )
-            run(cfg)
-    except Exception:  # a warm-up is an optimisation only
-        log.warning("warm-up failed", exc_info=True)
-    return time.perf_counter() - t0
 
 
 # ------------------------------------------------------------- scaling benchmark
@@ -370,9 +282,7 @@ def scaling_benchmark(
     scaling_config(cases[0])  # a bad --set fails here, before any process starts
     notify = on_progress or (lambda kind, payload: None)
     records: list[dict[str, Any]] = []
-    from explore_slam.processes import mp_context
-
-    ctx = mp_context()
+    ctx = mp_context("explore_slam.bench")
     with ctx.Manager() as manager:
         queue = manager.Queue()
         # One fresh worker per case, so each case's peak memory is its own.

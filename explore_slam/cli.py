@@ -114,12 +114,28 @@ def _refuse_own_sets(verb: str, sets: list[str] | None, own: dict[str, str]) -> 
         raise ConfigError(f"--set {item.strip()} conflicts with {verb}, which always uses {by}")
 
 
+def _number_text(value: Any, fmt: str) -> str:
+    """``value`` formatted, or ``n/a`` where a metric is undefined (``None`` in result.json)."""
+    return "n/a" if value is None else format(value, fmt)
+
+
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+
+
+def _dask_logging(verbose: bool) -> None:
+    """Dask's loggers follow ``-v`` like ours: importing ``distributed`` sets its loggers to
+    INFO, and with our handler on the root logger its scheduler and nanny lines would
+    reach stderr even under ``-q``. Without ``distributed`` the sweep says what to install."""
+    try:
+        import distributed  # noqa: F401  (imported for its logging set-up, then overruled)
+    except ImportError:
+        return
+    logging.getLogger("distributed").setLevel(logging.INFO if verbose else logging.WARNING)
 
 
 # ---------------------------------------------------------------------- run
@@ -185,7 +201,7 @@ def run(
     if save is not None and save.suffix != ".rrd":
         raise ConfigError(f"--save expects a FILE.rrd path, got '{save}'")
     w = load_world(cfg.world)
-    from explore_slam.bench import warm_up
+    from explore_slam.runner import warm_up
 
     warm_up()  # load the compiled kernels now, not inside the first decision step
     observers: list[Any] = []
@@ -277,7 +293,13 @@ def _print_summary(result: dict[str, Any], out: Path | None) -> None:
             f"{result['travel_distance_m']:.1f} m = {result['travel_distance_cells']:.0f} cells",
         ),
         ("coverage", f"{result['coverage']:.4f}"),
-        ("map accuracy", f"{result['map_accuracy']:.4f}"),
+        (
+            "map accuracy (all / occupied / free)",
+            " / ".join(
+                _number_text(result.get(k), ".4f")
+                for k in ("map_accuracy", "map_accuracy_occupied", "map_accuracy_free")
+            ),
+        ),
         (
             "ATE (SLAM / odometry)",
             f"{result['ate_rmse_m']:.3f} / {result['odometry_ate_rmse_m']:.3f} m",
@@ -397,6 +419,8 @@ def sweep(
     from explore_slam.sweep import sweep as run_sweep
 
     _setup_logging(verbose)
+    if engine == "dask":
+        _dask_logging(verbose)
     _refuse_own_sets("sweep", sets, SWEEP_OWN_KEYS)
     if noise not in ("default", "off"):
         raise ConfigError(f"--noise expects default or off, got '{noise}'")

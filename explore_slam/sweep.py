@@ -50,7 +50,6 @@ import yaml
 
 from explore_slam.errors import ConfigError, RunFolderError
 from explore_slam.files import atomic_write
-from explore_slam.processes import mp_context
 
 log = logging.getLogger(__name__)
 
@@ -376,14 +375,14 @@ def folder_row(task_row: dict[str, Any], folder: str | Path) -> dict[str, Any] |
 def execute_run(task: RunTask) -> dict[str, Any]:
     """Run one task into its folder and return its row; the function every engine executes.
 
-    The first call in a process warms the kernels up (:func:`explore_slam.bench.warm_up`).
+    The first call in a process warms the kernels up (:func:`explore_slam.runner.warm_up`).
     A folder that already holds a valid ``result.json`` is left alone. Anything else in the
     folder (a half-written run, an old error) is cleared first. An exception from the run is
     written to ``error.txt`` (the traceback) and returned as a row with status ``error``.
     """
     from explore_slam import experiment
-    from explore_slam.bench import warm_up
     from explore_slam.config import parse_config
+    from explore_slam.runner import warm_up
 
     folder = Path(task.folder)
     row = task.key_row()
@@ -586,6 +585,8 @@ _TABLE_ROWS: tuple[tuple[str, str, str, bool], ...] = (
     ("Avg. time (ms)", "decision_time_s.mean", "ms", False),
     ("Coverage", "coverage", "{:.3f}", False),
     ("Map accuracy", "map_accuracy", "{:.3f}", False),
+    ("Map accuracy, occupied", "map_accuracy_occupied", "{:.3f}", False),
+    ("Map accuracy, free", "map_accuracy_free", "{:.3f}", False),
     ("ATE RMSE (m)", "ate_rmse_m", "{:.3f}", False),
 )
 #: Starts per table block; the paper's Table 2 shows 14 starts as two blocks of 7.
@@ -785,13 +786,15 @@ def _worker_init() -> None:
 
 
 class _LocalEngine:
-    """``ProcessPoolExecutor`` of ``jobs`` workers (see :func:`.processes.mp_context`)."""
+    """``ProcessPoolExecutor`` of ``jobs`` workers (see :func:`explore_slam.runner.mp_context`)."""
 
     def __init__(self, jobs: int):
         from concurrent.futures import ProcessPoolExecutor
 
         self.jobs = jobs
-        ctx = mp_context()
+        from explore_slam.runner import mp_context
+
+        ctx = mp_context("explore_slam.sweep")
         self._make = lambda: ProcessPoolExecutor(
             max_workers=jobs, mp_context=ctx, initializer=_worker_init
         )
@@ -856,7 +859,10 @@ class _DaskEngine:
                 processes=True,
                 host="127.0.0.1",
                 dashboard_address=None,
-                silence_logs=logging.ERROR,
+                # The scheduler's HTTP server (health routes) on a free port: the default
+                # 8787 is taken by any other cluster on the machine, and Dask warns then.
+                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                silence_logs=logging.ERROR,  # the worker processes' own log lines
             )
             self.client = distributed.Client(self.cluster)
             self._slots = jobs

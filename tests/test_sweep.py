@@ -297,6 +297,34 @@ def test_dask_local_cluster(tmp_path: Path) -> None:
     assert again.ok and again.n_run == 0
 
 
+def test_quiet_dask_sweep_prints_no_dask_log_lines(tmp_path: Path) -> None:
+    """``-q`` with ``--engine dask``: the summary lines only, none of Dask's INFO lines, and
+    no warning about the dashboard port while another process holds Dask's default 8787."""
+    pytest.importorskip("distributed")
+    import socket
+
+    out = tmp_path / "quiet"
+    args = ["sweep", "--world", "tiny", "--starts", "1", "--planners", "dfs", "--seeds", "0"]
+    args += ["--engine", "dask", "-j", "1", "-q", "--set", "explorer.max_steps=5"]
+    with socket.socket() as busy:
+        try:
+            busy.bind(("127.0.0.1", 8787))
+            busy.listen()
+        except OSError:
+            pass  # in use already: the case to test either way
+        proc = subprocess.run(
+            [*CLI, *args, "--out", str(out)],
+            env=_env(),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == "", proc.stderr
+    assert "INFO" not in proc.stdout and "distributed" not in proc.stdout
+    assert "1 of 1 runs finished" in proc.stdout
+
+
 def test_dask_missing_is_one_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "distributed", None)  # import fails
     out = tmp_path / "nodask"
@@ -467,3 +495,21 @@ def test_summary_totals_match_results_csv_of_a_folder_sweep(tmp_path: Path) -> N
     # The existing tables stay.
     md = (out / "summary.md").read_text()
     assert "| Method | DFS | SF |" in md and "| Mean over starts and seeds | DFS | SF |" in md
+
+
+def test_many_runs_modules_do_not_import_each_other() -> None:
+    """sweep, bench and soak are siblings (DESIGN.md's layers): what they share lives below
+    them (``explore_slam.runner``), so none imports another, not even inside a function."""
+    import ast
+
+    siblings = {"explore_slam.sweep", "explore_slam.bench", "explore_slam.soak"}
+    for mod in sorted(siblings):
+        path = REPO / (mod.replace(".", "/") + ".py")
+        imported: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                imported.add(node.module)
+                imported.update(f"{node.module}.{a.name}" for a in node.names)
+        assert not (imported & (siblings - {mod})), f"{mod} imports {imported & siblings}"
