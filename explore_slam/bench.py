@@ -21,6 +21,7 @@ import numpy as np
 from explore_slam.config import FrontierConfig, GridConfig, SensorConfig
 from explore_slam.errors import ConfigError
 from explore_slam.grid import GridFrame, OccupancyGrid
+from explore_slam.runner import mp_context, slam_inputs, warm_up
 
 log = logging.getLogger(__name__)
 
@@ -49,9 +50,13 @@ def _bench_world(size: int = 400, resolution: float = 0.1, seed: int = 0) -> np.
 
 
 def kernel_medians(repeats: int = 200) -> dict[str, tuple[float, float]]:
-    """``{kernel: (median ms, target ms)}`` for the per-step kernels on 400x400 grids."""
+    """``{kernel: (median ms, target ms)}`` for the per-step kernels on 400x400 grids, and
+    the SLAM front end's registrations on :func:`slam_inputs`."""
+    from explore_slam.config import SlamConfig
     from explore_slam.frontier import detect_frontiers
     from explore_slam.sim.lidar import Lidar, cast_rays
+    from explore_slam.slam.icp import register
+    from explore_slam.slam.scan_match import match_scan
     from explore_slam.world import World
 
     res = 0.1
@@ -90,37 +95,30 @@ def kernel_medians(repeats: int = 200) -> dict[str, tuple[float, float]]:
         ),
         2.0,
     )
+    slam = slam_inputs()
+    scfg = SlamConfig()
+    # The reference as raw endpoints, as a laser-odometry step registers them (its search
+    # index and normals built in the call).
+    out["ICP registration, 360 beams"] = (
+        _median_ms(
+            lambda: register(
+                slam.points,
+                slam.reference,
+                slam.guess,
+                scfg.icp_max_distance_m,
+                sensor.range_sigma_m,
+            ),
+            repeats,
+        ),
+        1.0,
+    )
+    out["correlative match, 360 beams"] = (
+        _median_ms(
+            lambda: match_scan(slam.points, slam.grid, slam.guess, *slam.window, scfg), repeats
+        ),
+        2.0,
+    )
     return out
-
-
-# ------------------------------------------------------------------- warm-up
-_warm = False
-
-
-def warm_up() -> float:
-    """Run both planners for a few steps on ``tiny`` once per process; returns seconds spent.
-
-    The first call of each numba kernel in a process loads (or compiles) it, which would
-    otherwise land inside the first decision step of the first run (up to seconds) and
-    inflate its max decision time. Later calls return 0 at once. Never raises.
-    """
-    global _warm
-    if _warm:
-        return 0.0
-    _warm = True
-    t0 = time.perf_counter()
-    try:
-        from explore_slam.config import build_config
-        from explore_slam.experiment import run
-
-        for planner in ("dfs", "sf"):
-            cfg = build_config(
-                None, ["explorer.max_steps=3"], world="tiny", planner=planner, start=1
-            )
-            run(cfg)
-    except Exception:  # a warm-up is an optimisation only
-        log.warning("warm-up failed", exc_info=True)
-    return time.perf_counter() - t0
 
 
 # ------------------------------------------------------------- scaling benchmark
@@ -284,9 +282,7 @@ def scaling_benchmark(
     scaling_config(cases[0])  # a bad --set fails here, before any process starts
     notify = on_progress or (lambda kind, payload: None)
     records: list[dict[str, Any]] = []
-    from explore_slam.sweep import _mp_context
-
-    ctx = _mp_context()
+    ctx = mp_context("explore_slam.bench")
     with ctx.Manager() as manager:
         queue = manager.Queue()
         # One fresh worker per case, so each case's peak memory is its own.

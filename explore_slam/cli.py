@@ -114,6 +114,11 @@ def _refuse_own_sets(verb: str, sets: list[str] | None, own: dict[str, str]) -> 
         raise ConfigError(f"--set {item.strip()} conflicts with {verb}, which always uses {by}")
 
 
+def _number_text(value: Any, fmt: str) -> str:
+    """``value`` formatted, or ``n/a`` where a metric is undefined (``None`` in result.json)."""
+    return "n/a" if value is None else format(value, fmt)
+
+
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING,
@@ -122,11 +127,27 @@ def _setup_logging(verbose: bool) -> None:
     )
 
 
+def _dask_logging(verbose: bool) -> None:
+    """Dask's loggers follow ``-v`` like ours: importing ``distributed`` sets its loggers to
+    INFO, and with our handler on the root logger its scheduler and nanny lines would
+    reach stderr even under ``-q``. Without ``distributed`` the sweep says what to install."""
+    try:
+        import distributed  # noqa: F401  (imported for its logging set-up, then overruled)
+    except ImportError:
+        return
+    logging.getLogger("distributed").setLevel(logging.INFO if verbose else logging.WARNING)
+
+
 # ---------------------------------------------------------------------- run
 @app.command()
 def run(
     world: Annotated[
-        str | None, typer.Option("--world", "-w", help="Shipped world name or map_server YAML.")
+        str | None,
+        typer.Option(
+            "--world",
+            "-w",
+            help="Shipped world name, map_server YAML, procedural spec or houseexpo:FILE.json.",
+        ),
     ] = None,
     start: Annotated[
         int | None, typer.Option("--start", "-s", help="Start index in the world, from 1.")
@@ -180,7 +201,7 @@ def run(
     if save is not None and save.suffix != ".rrd":
         raise ConfigError(f"--save expects a FILE.rrd path, got '{save}'")
     w = load_world(cfg.world)
-    from explore_slam.bench import warm_up
+    from explore_slam.runner import warm_up
 
     warm_up()  # load the compiled kernels now, not inside the first decision step
     observers: list[Any] = []
@@ -272,7 +293,13 @@ def _print_summary(result: dict[str, Any], out: Path | None) -> None:
             f"{result['travel_distance_m']:.1f} m = {result['travel_distance_cells']:.0f} cells",
         ),
         ("coverage", f"{result['coverage']:.4f}"),
-        ("map accuracy", f"{result['map_accuracy']:.4f}"),
+        (
+            "map accuracy (all / occupied / free)",
+            " / ".join(
+                _number_text(result.get(k), ".4f")
+                for k in ("map_accuracy", "map_accuracy_occupied", "map_accuracy_free")
+            ),
+        ),
         (
             "ATE (SLAM / odometry)",
             f"{result['ate_rmse_m']:.3f} / {result['odometry_ate_rmse_m']:.3f} m",
@@ -345,7 +372,13 @@ def config_dump(config: ConfigOpt = None, sets: SetOpt = None) -> None:
 @app.command()
 def sweep(
     world: Annotated[
-        str, typer.Option("--world", "-w", help="Worlds, comma-separated (names or YAML paths).")
+        str,
+        typer.Option(
+            "--world",
+            "-w",
+            help="Worlds, comma-separated: names, YAML paths, specs (rooms:seed=3, "
+            "houseexpo:FILE.json) or folders (every world YAML in them, sorted by name).",
+        ),
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Sweep folder to write.")],
     starts: Annotated[
@@ -386,6 +419,8 @@ def sweep(
     from explore_slam.sweep import sweep as run_sweep
 
     _setup_logging(verbose)
+    if engine == "dask":
+        _dask_logging(verbose)
     _refuse_own_sets("sweep", sets, SWEEP_OWN_KEYS)
     if noise not in ("default", "off"):
         raise ConfigError(f"--noise expects default or off, got '{noise}'")

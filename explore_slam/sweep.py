@@ -4,7 +4,8 @@
 ``OUT/runs/<world>/<planner>/start<k>/seed<s>`` (written by
 :func:`~explore_slam.experiment.write_run_folder`, ``result.json`` last), then writes
 ``OUT/results.csv`` (one row per run, every scalar of ``result.json`` flattened) and
-``OUT/summary.md`` (the paper's Tables 2 and 3 per world, seeds averaged).
+``OUT/summary.md`` (the paper's Tables 2 and 3 per world, seeds averaged, and per planner
+the complete share and coverage spread over every run).
 
 Crash safety rests on one rule: a run folder counts as finished if and only if it holds a
 ``result.json`` that parses. A folder without one (a run killed half-way, or one that
@@ -47,7 +48,7 @@ from typing import Any, Literal
 
 import yaml
 
-from explore_slam.errors import ConfigError, RunFolderError, WorldError
+from explore_slam.errors import ConfigError, RunFolderError
 from explore_slam.files import atomic_write
 
 log = logging.getLogger(__name__)
@@ -109,7 +110,9 @@ class SweepSpec:
 
     ``starts`` is ``"all"`` (every start of each world) or start indices counting from 1
     (the paper's numbering); ``config_data`` is the nested override dict (``--config`` file
-    and ``--set`` already applied, see :func:`spec_config_data`).
+    and ``--set`` already applied, see :func:`spec_config_data`). A folder among ``worlds``
+    stands for every world YAML in it, sorted by name
+    (:func:`explore_slam.world.expand_worlds`; ``sweep.yaml`` lists the files).
     """
 
     worlds: list[str]
@@ -123,6 +126,11 @@ class SweepSpec:
     engine: Engine = "local"
     scheduler: str | None = None
     overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        from explore_slam.world import expand_worlds
+
+        self.worlds = expand_worlds(self.worlds)
 
     def identity(self) -> dict[str, Any]:
         """The part stored in ``sweep.yaml``; two specs with equal identities are one sweep."""
@@ -215,29 +223,24 @@ class SweepEvent:
 
 # ------------------------------------------------------------------- worlds
 def _load_world(name: str) -> Any:
-    """A shipped world, a map_server YAML, or a procedural spec like ``campus:x4``."""
+    """A shipped world, a map_server YAML, a procedural spec like ``campus:x4`` or a
+    HouseExpo plan (:func:`explore_slam.world.load_world`)."""
     from explore_slam.world import load_world
 
-    try:
-        return load_world(name)
-    except WorldError:
-        if ":" not in name and not _is_procedural(name):
-            raise
-    from explore_slam.worldgen import procedural_world
-
-    return procedural_world(name)
-
-
-def _is_procedural(name: str) -> bool:
-    from explore_slam.worldgen import PROCEDURAL
-
-    return name.split(":", 1)[0].strip().lower() in PROCEDURAL and not Path(name).exists()
+    return load_world(name)
 
 
 def world_slug(name: str) -> str:
-    """Folder name of a world: its name, a YAML path's stem, ``campus:x4`` -> ``campus_x4``."""
+    """Folder name of a world: its name, a YAML path's stem, ``campus:x4`` -> ``campus_x4``,
+    ``houseexpo:plans/abc.json:res=0.05`` -> ``houseexpo_abc_res_0.05``."""
     p = Path(name)
-    base = p.stem if p.suffix.lower() in (".yaml", ".yml") else name
+    if name.strip().lower().startswith("houseexpo:"):
+        from explore_slam.houseexpo import parse_spec
+
+        file, options = parse_spec(name)
+        base = "_".join(["houseexpo", file.stem, *(f"{k}_{v:g}" for k, v in options.items())])
+    else:
+        base = p.stem if p.suffix.lower() in (".yaml", ".yml") else name
     return re.sub(r"[^A-Za-z0-9._-]+", "_", base).strip("_") or "world"
 
 
@@ -372,14 +375,14 @@ def folder_row(task_row: dict[str, Any], folder: str | Path) -> dict[str, Any] |
 def execute_run(task: RunTask) -> dict[str, Any]:
     """Run one task into its folder and return its row; the function every engine executes.
 
-    The first call in a process warms the kernels up (:func:`explore_slam.bench.warm_up`).
+    The first call in a process warms the kernels up (:func:`explore_slam.runner.warm_up`).
     A folder that already holds a valid ``result.json`` is left alone. Anything else in the
     folder (a half-written run, an old error) is cleared first. An exception from the run is
     written to ``error.txt`` (the traceback) and returned as a row with status ``error``.
     """
     from explore_slam import experiment
-    from explore_slam.bench import warm_up
     from explore_slam.config import parse_config
+    from explore_slam.runner import warm_up
 
     folder = Path(task.folder)
     row = task.key_row()
@@ -582,10 +585,14 @@ _TABLE_ROWS: tuple[tuple[str, str, str, bool], ...] = (
     ("Avg. time (ms)", "decision_time_s.mean", "ms", False),
     ("Coverage", "coverage", "{:.3f}", False),
     ("Map accuracy", "map_accuracy", "{:.3f}", False),
+    ("Map accuracy, occupied", "map_accuracy_occupied", "{:.3f}", False),
+    ("Map accuracy, free", "map_accuracy_free", "{:.3f}", False),
     ("ATE RMSE (m)", "ate_rmse_m", "{:.3f}", False),
 )
 #: Starts per table block; the paper's Table 2 shows 14 starts as two blocks of 7.
 _STARTS_PER_BLOCK = 7
+#: Coverage a run should reach; the summary counts the runs below it, per planner.
+COVERAGE_TARGET = 0.97
 
 
 def _mean(values: Sequence[Any]) -> float | None:
@@ -605,6 +612,38 @@ def _label(planner: str) -> str:
     return planner.upper()
 
 
+def _percentile(values: Sequence[float], q: float) -> float:
+    """The ``q``-th percentile of ``values`` (not empty), interpolated linearly between the
+    two nearest ranks as ``numpy.percentile`` does by default."""
+    v = sorted(values)
+    pos = (len(v) - 1) * q / 100.0
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(v) - 1)
+    return v[lo] + (v[hi] - v[lo]) * (pos - lo)
+
+
+def planner_totals(rows: Sequence[dict[str, Any]], planner: str) -> dict[str, Any]:
+    """Over every run of ``planner`` (failed ones included): ``runs``, ``complete_pct``
+    (percent with status ``complete``), coverage ``coverage_min`` / ``coverage_p5`` /
+    ``coverage_median`` over the runs that report a coverage (``None`` without any), and
+    ``below_target``, how many of those have coverage under :data:`COVERAGE_TARGET`."""
+    mine = [r for r in rows if r.get("planner") == planner]
+    cov = [
+        float(c)
+        for c in (r.get("coverage") for r in mine)
+        if isinstance(c, int | float) and not isinstance(c, bool) and math.isfinite(float(c))
+    ]
+    n_complete = sum(1 for r in mine if r.get("status") == "complete")
+    return {
+        "runs": len(mine),
+        "complete_pct": 100.0 * n_complete / len(mine) if mine else None,
+        "coverage_min": min(cov) if cov else None,
+        "coverage_p5": _percentile(cov, 5) if cov else None,
+        "coverage_median": _percentile(cov, 50) if cov else None,
+        "below_target": sum(1 for c in cov if c < COVERAGE_TARGET),
+    }
+
+
 def summary_markdown(
     rows: list[dict[str, Any]],
     tasks: Sequence[RunTask] | None = None,
@@ -612,8 +651,10 @@ def summary_markdown(
     title: str = "Sweep summary",
 ) -> str:
     """``summary.md``: per world, the paper's Table 2/3 layout (starts across, DFS beside SF,
-    seeds averaged), then per planner the means over every finished run, then status counts
-    and the sweep's wall time. Cells with no finished run show ``–``.
+    seeds averaged), then per planner the means over every finished run, then status counts;
+    then per planner over every run of the sweep (:func:`planner_totals`: complete %,
+    coverage min / p5 / median, runs below :data:`COVERAGE_TARGET`), and the sweep's wall
+    time. Cells with no finished run show ``–``.
 
     ``tasks`` (the planned runs) fix the layout and the run count; without them (e.g. from
     :func:`load_results` rows in a notebook) the rows' own worlds, starts and planners do.
@@ -692,6 +733,23 @@ def summary_markdown(
             status_cells.append(", ".join(f"{k} {v}" for k, v in sorted(counts.items())) or "–")
         lines.append("| " + " | ".join(status_cells) + " |")
         lines.append("")
+    lines.append("## Every run, per planner")
+    lines.append("")
+    lines.append(
+        "| Method | Runs | Complete % | Coverage min | p5 | median "
+        f"| Coverage < {COVERAGE_TARGET:g} |"
+    )
+    lines.append("|---|" + "|".join(["---:"] * 6) + "|")
+    for p in planners:
+        tot = planner_totals(rows, p)
+        lines.append(
+            f"| {_label(p)} | {tot['runs']} | {_fmt(tot['complete_pct'], '{:.1f}')} | "
+            + " | ".join(
+                _fmt(tot[k], "{:.4f}") for k in ("coverage_min", "coverage_p5", "coverage_median")
+            )
+            + f" | {tot['below_target']} |"
+        )
+    lines.append("")
     errors = [r for r in rows if r.get("status") == "error"]
     if errors:
         lines.append("## Failed runs")
@@ -727,27 +785,16 @@ def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _mp_context() -> Any:
-    """``forkserver`` with the experiment modules preloaded (workers start with gtsam, numba
-    and cv2 imported, and no fork of a process that has threads, such as a progress bar's
-    or a Jupyter kernel's); ``spawn`` where there is no forkserver."""
-    import multiprocessing
-
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["explore_slam.experiment", "explore_slam.sweep"])
-        return ctx
-    return multiprocessing.get_context("spawn")
-
-
 class _LocalEngine:
-    """``ProcessPoolExecutor`` of ``jobs`` workers (see :func:`_mp_context`)."""
+    """``ProcessPoolExecutor`` of ``jobs`` workers (see :func:`explore_slam.runner.mp_context`)."""
 
     def __init__(self, jobs: int):
         from concurrent.futures import ProcessPoolExecutor
 
         self.jobs = jobs
-        ctx = _mp_context()
+        from explore_slam.runner import mp_context
+
+        ctx = mp_context("explore_slam.sweep")
         self._make = lambda: ProcessPoolExecutor(
             max_workers=jobs, mp_context=ctx, initializer=_worker_init
         )
@@ -812,7 +859,10 @@ class _DaskEngine:
                 processes=True,
                 host="127.0.0.1",
                 dashboard_address=None,
-                silence_logs=logging.ERROR,
+                # The scheduler's HTTP server (health routes) on a free port: the default
+                # 8787 is taken by any other cluster on the machine, and Dask warns then.
+                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                silence_logs=logging.ERROR,  # the worker processes' own log lines
             )
             self.client = distributed.Client(self.cluster)
             self._slots = jobs

@@ -297,6 +297,34 @@ def test_dask_local_cluster(tmp_path: Path) -> None:
     assert again.ok and again.n_run == 0
 
 
+def test_quiet_dask_sweep_prints_no_dask_log_lines(tmp_path: Path) -> None:
+    """``-q`` with ``--engine dask``: the summary lines only, none of Dask's INFO lines, and
+    no warning about the dashboard port while another process holds Dask's default 8787."""
+    pytest.importorskip("distributed")
+    import socket
+
+    out = tmp_path / "quiet"
+    args = ["sweep", "--world", "tiny", "--starts", "1", "--planners", "dfs", "--seeds", "0"]
+    args += ["--engine", "dask", "-j", "1", "-q", "--set", "explorer.max_steps=5"]
+    with socket.socket() as busy:
+        try:
+            busy.bind(("127.0.0.1", 8787))
+            busy.listen()
+        except OSError:
+            pass  # in use already: the case to test either way
+        proc = subprocess.run(
+            [*CLI, *args, "--out", str(out)],
+            env=_env(),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == "", proc.stderr
+    assert "INFO" not in proc.stdout and "distributed" not in proc.stdout
+    assert "1 of 1 runs finished" in proc.stdout
+
+
 def test_dask_missing_is_one_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "distributed", None)  # import fails
     out = tmp_path / "nodask"
@@ -332,3 +360,156 @@ def test_scaling_budgets_and_median_ratios() -> None:
         ("sf", 4),
     ]
     assert [r["median_ratio"] for r in out] == pytest.approx([1.0, 1.5, 1.0, 5.0])
+
+
+# ------------------------------------------------------------- folders of worlds
+def _tiny_copy(folder: Path, name: str) -> Path:
+    """The shipped tiny world as ``folder/name.yaml`` (its image beside it)."""
+    from explore_slam.world import worlds_dir
+
+    folder.mkdir(parents=True, exist_ok=True)
+    meta = yaml.safe_load((worlds_dir() / "tiny.yaml").read_text())
+    image = folder / f"{name}.pgm"
+    image.write_bytes((worlds_dir() / meta["image"]).read_bytes())
+    meta["image"] = image.name
+    path = folder / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(meta))
+    return path
+
+
+def test_a_folder_stands_for_its_world_yamls(tmp_path: Path) -> None:
+    from explore_slam.errors import WorldError
+
+    d = tmp_path / "worlds"
+    b, a = _tiny_copy(d, "b_tiny"), _tiny_copy(d, "a_tiny")
+    (d / "notes.txt").write_text("not a world")
+    spec = _spec(tmp_path / "sw", worlds=["corridor", str(d), "rooms:seed=1", str(a)])
+    assert spec.worlds == ["corridor", str(a), str(b), "rooms:seed=1"]
+    assert spec.identity()["worlds"] == spec.worlds
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "x.json").write_text("{}")
+    for folder in (empty, tmp_path / "other"):
+        with pytest.raises(WorldError, match="holds no world YAML") as info:
+            _spec(tmp_path / "sw", worlds=["tiny", str(folder)])
+        assert "\n" not in str(info.value)
+
+
+def test_cli_refuses_an_empty_world_folder_with_one_line(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    p = subprocess.run(
+        [*CLI, "sweep", "--world", f"tiny,{tmp_path / 'empty'}", "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        timeout=120,
+        check=False,
+    )
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "no world YAML" in lines[0]
+    assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------- per-planner totals
+def _totals_table(md: str) -> dict[str, list[str]]:
+    """The rows of the summary's per-planner table over every run, by method."""
+    lines = md.splitlines()
+    i = lines.index("## Every run, per planner")
+    out: dict[str, list[str]] = {}
+    for ln in lines[i + 4 :]:
+        if not ln.startswith("|"):
+            break
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        out[cells[0]] = cells[1:]
+    return out
+
+
+def test_per_planner_totals_known_answer() -> None:
+    import numpy as np
+
+    from explore_slam.sweep import planner_totals, summary_markdown
+
+    covs = [0.99, 0.95, 1.0, 0.96, 0.98]
+    rows: list[dict[str, Any]] = [
+        {
+            "world": "w",
+            "planner": "dfs",
+            "start": i + 1,
+            "seed": 0,
+            "status": "complete" if c >= 0.97 else "budget_exhausted",
+            "coverage": c,
+            "folder": f"runs/w/dfs/start{i + 1}/seed0",
+        }
+        for i, c in enumerate(covs)
+    ]
+    rows.append(
+        {"world": "w", "planner": "dfs", "start": 6, "seed": 0, "status": "error",
+         "error": "boom", "folder": "runs/w/dfs/start6/seed0"}
+    )  # fmt: skip
+    rows.append(
+        {"world": "w", "planner": "sf", "start": 1, "seed": 0, "status": "stuck",
+         "coverage": 0.5, "folder": "runs/w/sf/start1/seed0"}
+    )  # fmt: skip
+    t = planner_totals(rows, "dfs")
+    assert t["runs"] == 6 and t["complete_pct"] == pytest.approx(100 * 3 / 6)
+    assert t["coverage_min"] == 0.95 and t["below_target"] == 2
+    assert t["coverage_p5"] == pytest.approx(float(np.percentile(covs, 5)))
+    assert t["coverage_median"] == pytest.approx(0.98)
+    table = _totals_table(summary_markdown(rows))
+    assert table["DFS"] == ["6", "50.0", "0.9500", f"{np.percentile(covs, 5):.4f}", "0.9800", "2"]
+    assert table["SF"] == ["1", "0.0", "0.5000", "0.5000", "0.5000", "1"]
+    assert planner_totals(rows, "bfs")["complete_pct"] is None
+
+
+def test_summary_totals_match_results_csv_of_a_folder_sweep(tmp_path: Path) -> None:
+    import numpy as np
+
+    from explore_slam.sweep import COVERAGE_TARGET
+
+    d = tmp_path / "worlds"
+    _tiny_copy(d, "tiny_copy")
+    out = tmp_path / "sw"
+    spec = _spec(
+        out, worlds=[str(d)], starts=[1], jobs=1, config_data={"explorer": {"max_steps": 6}}
+    )
+    res = sweep(spec)
+    assert res.ok and res.n_total == 2
+    rows = _csv_rows(out)
+    assert {r["world"] for r in rows} == {str(d / "tiny_copy.yaml")}
+    assert {r["folder"].split("/")[1] for r in rows} == {"tiny_copy"}
+    table = _totals_table((out / "summary.md").read_text())
+    for planner in ("dfs", "sf"):
+        mine = [r for r in rows if r["planner"] == planner]
+        cov = [float(r["coverage"]) for r in mine]
+        complete = 100 * sum(r["status"] == "complete" for r in mine) / len(mine)
+        assert table[planner.upper()] == [
+            str(len(mine)),
+            f"{complete:.1f}",
+            f"{min(cov):.4f}",
+            f"{np.percentile(cov, 5):.4f}",
+            f"{np.median(cov):.4f}",
+            str(sum(c < COVERAGE_TARGET for c in cov)),
+        ]
+    # The existing tables stay.
+    md = (out / "summary.md").read_text()
+    assert "| Method | DFS | SF |" in md and "| Mean over starts and seeds | DFS | SF |" in md
+
+
+def test_many_runs_modules_do_not_import_each_other() -> None:
+    """sweep, bench and soak are siblings (DESIGN.md's layers): what they share lives below
+    them (``explore_slam.runner``), so none imports another, not even inside a function."""
+    import ast
+
+    siblings = {"explore_slam.sweep", "explore_slam.bench", "explore_slam.soak"}
+    for mod in sorted(siblings):
+        path = REPO / (mod.replace(".", "/") + ".py")
+        imported: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                imported.add(node.module)
+                imported.update(f"{node.module}.{a.name}" for a in node.names)
+        assert not (imported & (siblings - {mod})), f"{mod} imports {imported & siblings}"
