@@ -124,7 +124,7 @@ def kernel_medians(repeats: int = 200) -> dict[str, tuple[float, float]]:
 # ------------------------------------------------------------- scaling benchmark
 #: Campus scales of the scaling benchmark (area x1, x4, x16, x64; see ``worldgen.campus``).
 SCALING_SIZES = (1, 4, 16, 64)
-#: Step budget per unit of campus area: the default budget (400 steps) grows with the area.
+#: Step budget per unit of campus area (it grows with the area).
 STEPS_PER_SCALE = 400
 #: Travel budget per unit of campus area, metres.
 TRAVEL_M_PER_SCALE = 5000.0

@@ -199,7 +199,7 @@ class SlamConfig(_Section):
 class ExplorerConfig(_Section):
     """The decision loop and its safety limits."""
 
-    max_steps: int = Field(400, ge=1)
+    max_steps: int = Field(2000, ge=1)
     """Step budget: the run ends ``budget_exhausted`` after this many decision steps."""
     max_travel_m: float = Field(5000.0, gt=0.0)
     """Travel budget in metres; the run ends ``budget_exhausted`` past it."""

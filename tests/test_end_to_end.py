@@ -28,6 +28,7 @@ RESULT_KEYS = {
     "planner",
     "seed",
     "status",
+    "remaining_frontier_cells",
     "n_measurements",
     "n_nodes",
     "n_loop_closures",
@@ -47,9 +48,23 @@ RESULT_KEYS = {
 
 
 @functools.cache
-def _run(world: str, start: int, planner: str, noise: str = "off", seed: int = 0) -> RunResult:
+def _run(
+    world: str,
+    start: int,
+    planner: str,
+    noise: str = "off",
+    seed: int = 0,
+    cross_check: str = "neighbours",
+) -> RunResult:
     cfg = parse_config(
-        {"world": world, "start": start, "planner": planner, "noise": noise, "seed": seed}
+        {
+            "world": world,
+            "start": start,
+            "planner": planner,
+            "noise": noise,
+            "seed": seed,
+            "frontier": {"cross_check": cross_check},
+        }
     )
     return run(cfg)
 
@@ -64,6 +79,9 @@ def _check(res: RunResult) -> None:
     assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
     assert r["coverage"] >= MIN_COVERAGE, f"{where}: coverage {r['coverage']:.4f}"
     assert r["map_accuracy"] >= MIN_ACCURACY, f"{where}: map accuracy {r['map_accuracy']:.4f}"
+    assert r["remaining_frontier_cells"] == 0, where
+    if r["noise"] == "off":
+        assert r["contacts"] == 0, f"{where}: {r['contacts']} contacts with exact odometry"
 
 
 @pytest.mark.parametrize("planner", ["dfs", "sf"])
@@ -88,6 +106,50 @@ def test_ci_subset_completes(world: str, start: int, planner: str) -> None:
 )
 def test_full_matrix_completes(world: str, start: int, planner: str) -> None:
     _check(_run(world, start, planner))
+
+
+@pytest.mark.parametrize(("world", "start"), [("corridor", 1), ("corridors", 1)])
+def test_paper_cross_check_mode_completes(world: str, start: int) -> None:
+    """``frontier.cross_check=paper`` (Sec. 3.1 to the letter, plus the one rule that makes it
+    end) completes with exact odometry and with the default noise."""
+    _check(_run(world, start, "dfs", cross_check="paper"))
+    res = _run(world, start, "dfs", noise="default", cross_check="paper")
+    r = res.result
+    assert r["status"] == "complete" and r["coverage"] >= MIN_COVERAGE, r["reason"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("noise", ["off", "default"])
+@pytest.mark.parametrize(
+    ("world", "start"),
+    [(w, s) for w in ("tiny", "corridor", "hall", "corridors") for s in _starts(w)],
+)
+def test_full_matrix_paper_mode_completes(world: str, start: int, noise: str) -> None:
+    res = _run(world, start, "dfs", noise=noise, cross_check="paper")
+    r = res.result
+    where = f"paper mode on {world} start {start}, noise {noise}"
+    assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
+    assert r["coverage"] >= MIN_COVERAGE, f"{where}: coverage {r['coverage']:.4f}"
+    if noise == "off":
+        assert r["contacts"] == 0, where
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("world", "start"), [(w, s) for w in ("corridor", "hall", "corridors") for s in _starts(w)]
+)
+def test_full_matrix_default_noise_completes(world: str, start: int) -> None:
+    r = _run(world, start, "dfs", noise="default").result
+    where = f"dfs on {world} start {start}, default noise"
+    assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
+    assert r["coverage"] >= MIN_COVERAGE, f"{where}: coverage {r['coverage']:.4f}"
+
+
+def test_wall_time_budget_ends_a_run() -> None:
+    cfg = parse_config({"world": "corridor", "start": 1, "explorer": {"max_wall_s": 1e-3}})
+    r = run(cfg).result
+    assert r["status"] == "budget_exhausted" and "wall-time budget" in r["reason"]
+    assert r["n_steps"] == 1 and r["remaining_frontier_cells"] > 0
 
 
 def test_result_has_the_contract_keys() -> None:
