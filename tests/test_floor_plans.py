@@ -49,8 +49,9 @@ def reachable_frontier_cells(res: RunResult) -> int:
     """Frontier cells of the final map the robot's body can get onto, computed afresh.
 
     A frontier cell is known free, 4-adjacent to an unknown cell (after a 3x3 opening of the
-    unknown cells, outside the map unknown) and not 8-adjacent to an occupied one, in an
-    8-connected group of at least 3. The robot's centre may stand on a free cell whose centre
+    unknown cells) and not 8-adjacent to an occupied one, in an 8-connected group of at least
+    3. Past the exported map's edge nothing is known either way: the export is cut to the
+    world's extent (in whose ground truth the outside is wall), so the edge borders nothing. The robot's centre may stand on a free cell whose centre
     lies at least its radius plus half a cell diagonal from an occupied cell's square; its
     body covers what lies within its radius plus a cell of such a place connected to it.
     """
@@ -58,8 +59,8 @@ def reachable_frontier_cells(res: RunResult) -> int:
     res_m = res.world.resolution
     radius = res.config.motion.robot_radius_m
     pad = 3
-    unknown = np.pad(tri == UNKNOWN, pad, constant_values=True)
-    unknown = ndimage.binary_opening(unknown, structure=np.ones((3, 3)), border_value=1)
+    unknown = np.pad(tri == UNKNOWN, pad, constant_values=False)
+    unknown = ndimage.binary_opening(unknown, structure=np.ones((3, 3)))
     four = ndimage.generate_binary_structure(2, 1)
     near_unknown = ndimage.binary_dilation(unknown, structure=four)[pad:-pad, pad:-pad]
     near_occ = ndimage.binary_dilation(tri == OCCUPIED, structure=np.ones((3, 3)))
