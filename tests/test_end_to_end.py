@@ -73,12 +73,13 @@ def _starts(world: str) -> list[int]:
     return list(range(1, len(load_world(world).starts) + 1))
 
 
-def _check(res: RunResult) -> None:
+def _check(res: RunResult, min_accuracy: float | None = MIN_ACCURACY) -> None:
     r = res.result
-    where = f"{r['planner']} on {r['world']} start {r['start']}"
+    where = f"{r['planner']} on {r['world']} start {r['start']}, noise {r['noise']}"
     assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
     assert r["coverage"] >= MIN_COVERAGE, f"{where}: coverage {r['coverage']:.4f}"
-    assert r["map_accuracy"] >= MIN_ACCURACY, f"{where}: map accuracy {r['map_accuracy']:.4f}"
+    if min_accuracy is not None:
+        assert r["map_accuracy"] >= min_accuracy, f"{where}: accuracy {r['map_accuracy']:.4f}"
     assert r["remaining_frontier_cells"] == 0, where
     if r["noise"] == "off":
         assert r["contacts"] == 0, f"{where}: {r['contacts']} contacts with exact odometry"
@@ -113,9 +114,7 @@ def test_paper_cross_check_mode_completes(world: str, start: int) -> None:
     """``frontier.cross_check=paper`` (Sec. 3.1 to the letter, plus the one rule that makes it
     end) completes with exact odometry and with the default noise."""
     _check(_run(world, start, "dfs", cross_check="paper"))
-    res = _run(world, start, "dfs", noise="default", cross_check="paper")
-    r = res.result
-    assert r["status"] == "complete" and r["coverage"] >= MIN_COVERAGE, r["reason"]
+    _check(_run(world, start, "dfs", noise="default", cross_check="paper"), min_accuracy=None)
 
 
 @pytest.mark.slow
@@ -126,12 +125,7 @@ def test_paper_cross_check_mode_completes(world: str, start: int) -> None:
 )
 def test_full_matrix_paper_mode_completes(world: str, start: int, noise: str) -> None:
     res = _run(world, start, "dfs", noise=noise, cross_check="paper")
-    r = res.result
-    where = f"paper mode on {world} start {start}, noise {noise}"
-    assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
-    assert r["coverage"] >= MIN_COVERAGE, f"{where}: coverage {r['coverage']:.4f}"
-    if noise == "off":
-        assert r["contacts"] == 0, where
+    _check(res, min_accuracy=MIN_ACCURACY if noise == "off" else None)
 
 
 @pytest.mark.slow
@@ -139,10 +133,7 @@ def test_full_matrix_paper_mode_completes(world: str, start: int, noise: str) ->
     ("world", "start"), [(w, s) for w in ("corridor", "hall", "corridors") for s in _starts(w)]
 )
 def test_full_matrix_default_noise_completes(world: str, start: int) -> None:
-    r = _run(world, start, "dfs", noise="default").result
-    where = f"dfs on {world} start {start}, default noise"
-    assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
-    assert r["coverage"] >= MIN_COVERAGE, f"{where}: coverage {r['coverage']:.4f}"
+    _check(_run(world, start, "dfs", noise="default"), min_accuracy=None)
 
 
 def test_wall_time_budget_ends_a_run() -> None:

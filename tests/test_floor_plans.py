@@ -51,9 +51,10 @@ def reachable_frontier_cells(res: RunResult) -> int:
     A frontier cell is known free, 4-adjacent to an unknown cell (after a 3x3 opening of the
     unknown cells) and not 8-adjacent to an occupied one, in an 8-connected group of at least
     3. Past the exported map's edge nothing is known either way: the export is cut to the
-    world's extent (in whose ground truth the outside is wall), so the edge borders nothing. The robot's centre may stand on a free cell whose centre
-    lies at least its radius plus half a cell diagonal from an occupied cell's square; its
-    body covers what lies within its radius plus a cell of such a place connected to it.
+    world's extent (in whose ground truth the outside is wall), so the edge borders nothing.
+    The robot's centre may stand on a free cell whose centre lies at least its radius plus
+    half a cell diagonal from an occupied cell's square; its body covers what lies within its
+    radius plus a cell of such a place connected to it.
     """
     tri = res.map_tristate
     res_m = res.world.resolution
