@@ -1,7 +1,8 @@
 """End-to-end exploration runs: status, coverage and map accuracy on the shipped worlds.
 
-CI runs `tiny` from every start and `corridor` and `hall` from two starts each; the full
-matrix (every shipped world, every start, both planners) is marked slow.
+CI runs `tiny` from every start, `corridor` and `hall` from two starts each and `corridors`
+(the paper's environment 2) from one; the full matrices (every shipped world, every start,
+both planners, both cross-check modes, with and without noise) are marked slow.
 """
 
 from __future__ import annotations
@@ -93,7 +94,8 @@ def test_tiny_every_start_completes(planner: str, start: int) -> None:
 
 @pytest.mark.parametrize("planner", ["dfs", "sf"])
 @pytest.mark.parametrize(
-    ("world", "start"), [("corridor", 1), ("corridor", 8), ("hall", 1), ("hall", 6)]
+    ("world", "start"),
+    [("corridor", 1), ("corridor", 8), ("hall", 1), ("hall", 6), ("corridors", 1)],
 )
 def test_ci_subset_completes(world: str, start: int, planner: str) -> None:
     _check(_run(world, start, planner))

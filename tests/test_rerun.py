@@ -323,7 +323,7 @@ def test_true_trajectory_is_the_simulated_one(dfs_run: tuple[RunResult, Path, Rr
     assert strip == pytest.approx(true, abs=1e-3)
     # Noise off: the estimate, placed by the start pose, overlays the truth.
     est = np.array(rrd.last("world/trajectory/estimate", "LineStrips2D:strips")[0])
-    assert est == pytest.approx(true, abs=0.1)
+    assert est == pytest.approx(true, abs=2e-4)  # as exact as result.json: steps round to 0.1 mm
     # The robot is a static disc placed by a transform: one per step, at the true pose.
     poses = rrd.values("world/robot/true", "Transform3D:translation")
     assert len(poses) == len(res.steps)

@@ -18,10 +18,10 @@ from explore_slam.errors import ConfigError
 from explore_slam.soak import STATUSES, SoakReport, SoakRun, SoakTask, soak
 
 CLI = (sys.executable, "-m", "explore_slam.cli")
-#: The CI bar over 20 worlds (the issue's own target, over 200 worlds, is 99%). Measured: 39
-#: of 40 (97.5%); dfs on random:seed=2 (mixed:seed=2:w=16:h=22.2) ends stuck at coverage
-#: 0.986 (no progress in 8 consecutive steps).
-MIN_COMPLETE = 0.95
+#: Every run of the CI set (20 worlds, both planners) must complete; over the 200 worlds of the
+#: slow soak, at least 99% of the runs.
+MIN_COMPLETE = 1.0
+MIN_COMPLETE_SOAK = 0.99
 
 
 def _describe(report: SoakReport) -> str:
@@ -29,7 +29,7 @@ def _describe(report: SoakReport) -> str:
     return "\n".join(lines) or "(all complete)"
 
 
-def _check_soak(report: SoakReport, n_worlds: int) -> None:
+def _check_soak(report: SoakReport, n_worlds: int, min_complete: float = MIN_COMPLETE) -> None:
     assert len(report.runs) == 2 * n_worlds
     assert [(r.world_seed, r.planner) for r in report.runs] == [
         (s, p) for s in range(n_worlds) for p in ("dfs", "sf")
@@ -38,7 +38,7 @@ def _check_soak(report: SoakReport, n_worlds: int) -> None:
     assert sum(counts.values()) == len(report.runs)
     assert counts["crashed"] == 0, _describe(report)
     assert counts["hung"] == 0, _describe(report)
-    assert report.complete_fraction() >= MIN_COMPLETE, _describe(report)
+    assert report.complete_fraction() >= min_complete, _describe(report)
     for r in report.runs:
         assert r.coverage is not None and 0.0 < r.coverage <= 1.0
         assert r.world.split(":")[0] in ("rooms", "corridors", "hall", "mixed")
@@ -50,6 +50,12 @@ def test_soak_20_worlds() -> None:
     """About 25-35 s on 2 cores (the brief's limit for leaving it unmarked is ~2 minutes)."""
     report = soak(20, ("dfs", "sf"), seed0=0, noise="default", jobs=2, budget=120.0)
     _check_soak(report, 20)
+
+
+@pytest.mark.slow
+def test_soak_200_worlds() -> None:
+    report = soak(200, ("dfs", "sf"), seed0=0, noise="default", jobs=2, budget=120.0)
+    _check_soak(report, 200, MIN_COMPLETE_SOAK)
 
 
 # ---------------------------------------------------------------- the guard
