@@ -212,6 +212,7 @@ def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
         "n_nodes": res["n_nodes"],
         "coverage": res["coverage"],
         "decision_time_s": res["decision_time_s"],
+        **{f"{p}_time_s": res[f"{p}_time_s"] for p in ("slam", "map", "planning")},
         "quarter_ratio": quarter_ratio(times),
         "wall_time_s": time.perf_counter() - t0,
         "peak_rss_mb": _peak_rss_mb(),

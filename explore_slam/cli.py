@@ -308,6 +308,15 @@ def _print_summary(result: dict[str, Any], out: Path | None) -> None:
             "decision time min/avg/max",
             f"{dt['min'] * 1e3:.1f} / {dt['mean'] * 1e3:.1f} / {dt['max'] * 1e3:.1f} ms",
         ),
+        (
+            "  avg slam / map / planning",
+            " / ".join(
+                f"{result[f'{p}_time_s']['mean'] * 1e3:.1f}" for p in ("slam", "map", "planning")
+            )
+            + " ms",
+        ),
+        ("frontier left (reachable cells)", str(result["remaining_frontier_cells"])),
+        ("contacts / legs stopped short", f"{result['contacts']} / {result['n_blocked']}"),
         ("wall time", f"{result['wall_time_s']:.1f} s"),
     ]
     if out is not None:
@@ -656,6 +665,12 @@ def _bench_scaling(
         return scaling_benchmark(sizes, planners, seed, jobs, sets, on_progress)
 
 
+def _part_ms(record: dict[str, Any], part: str) -> str:
+    """The median of one part of the decision time in a scaling record, ms (or a dash)."""
+    stats = record.get(f"{part}_time_s")
+    return "–" if not stats else f"{stats['median'] * 1e3:.1f}"
+
+
 def _print_scaling(console: Any, records: list[dict[str, Any]]) -> None:
     from rich import box
     from rich.table import Table
@@ -664,12 +679,14 @@ def _print_scaling(console: Any, records: list[dict[str, Any]]) -> None:
         title="scaling: decision time per step on campus worlds (noise on)",
         box=box.SIMPLE_HEAD,
         caption="q4/q1: median of the last quarter of steps over the first; "
-        "med/x1: median over the same planner's at x1; peak MB: the run's peak resident memory",
+        "med/x1: median over the same planner's at x1; slam, map, plan: medians of the parts "
+        "of the decision time, ms; peak MB: the run's peak resident memory",
     )
     for col in ("size", "planner", "status", "cov.", "nodes", "steps"):
         t.add_column(col, justify="left" if col in ("planner", "status") else "right")
-    for col in ("med ms", "p95 ms", "max ms", "q4/q1", "med/x1", "peak MB"):
+    for col in ("med ms", "slam", "map", "plan", "p95 ms", "max ms", "q4/q1", "med/x1"):
         t.add_column(col, justify="right")
+    t.add_column("peak MB", justify="right")
     for r in records:
         dt = r["decision_time_s"]
         ratio = r.get("median_ratio")
@@ -681,6 +698,7 @@ def _print_scaling(console: Any, records: list[dict[str, Any]]) -> None:
             str(r["n_nodes"]),
             str(r["n_steps"]),
             f"{dt['median'] * 1e3:.1f}",
+            *(_part_ms(r, p) for p in ("slam", "map", "planning")),
             f"{dt['p95'] * 1e3:.1f}",
             f"{dt['max'] * 1e3:.1f}",
             f"{r['quarter_ratio']:.2f}",

@@ -32,7 +32,7 @@ from explore_slam.files import atomic_write
 from explore_slam.grid import FREE, OCCUPIED, UNKNOWN
 from explore_slam.metrics import SeenMap, ate_rmse, finite_or_none, map_accuracies, time_stats
 from explore_slam.sim.simulation import Simulation
-from explore_slam.strategies.base import Strategy
+from explore_slam.strategies.base import PARTS, Strategy
 from explore_slam.strategies.local_tree import LocalTreeStrategy
 from explore_slam.strategies.shortest_frontier import ShortestFrontierStrategy
 from explore_slam.world import World, load_world, map_server_meta
@@ -92,6 +92,7 @@ class _Metrics(Observer):
                 "goal_y": round(d.goal_xy[1], 4) if d.goal_xy else "",
                 "path_length_m": round(d.path_length_m, 4),
                 "decision_time_s": step.decision_time_s,
+                **{f"{p}_time_s": step.parts_s.get(p, 0.0) for p in PARTS},
                 "n_new_children": a.n_new_children,
                 "n_retired": a.n_retired,
                 "n_frontier_cells": a.n_frontier_cells,
@@ -231,6 +232,7 @@ def run(
         "dropped_segments": dict(sorted(strategy.dropped.items())),
         "retired_targets": dict(sorted(strategy.retired.items())),
         "decision_time_s": time_stats(times),
+        **{f"{p}_time_s": time_stats(outcome.part_times_s(p)) for p in PARTS},
         "decision_times_s": times,
         "sim_time_s": sim.sim_time_s,
         "wall_time_s": time.perf_counter() - t_start,

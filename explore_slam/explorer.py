@@ -57,6 +57,8 @@ class Step:
     arrival: Arrival
     decision: Decision
     decision_time_s: float
+    parts_s: dict[str, float] = field(default_factory=dict)
+    """The decision time in its parts (``slam``, ``map``, ``planning``; they add up to it)."""
     distance_m: float = 0.0
     """Distance driven by the move that followed this decision (odometry), metres."""
     contact: bool = False
@@ -92,6 +94,10 @@ class Outcome:
     def decision_times_s(self) -> list[float]:
         return [s.decision_time_s for s in self.steps]
 
+    def part_times_s(self, part: str) -> list[float]:
+        """One part of the decision time (``slam``, ``map``, ``planning``), per step."""
+        return [s.parts_s.get(part, 0.0) for s in self.steps]
+
 
 class Explorer:
     """Runs one strategy against a sensorimotor interface until it is done or a limit hits."""
@@ -122,10 +128,11 @@ class Explorer:
         idle = 0
         seen_nodes = 0
         for k in range(self.config.max_steps):
+            self.strategy.clock.reset()
             t0 = time.perf_counter()
             decision, arrival = self.strategy.arrive(scan, odom, dist, trail)
             dt = time.perf_counter() - t0
-            step = Step(k, arrival, decision, dt)
+            step = Step(k, arrival, decision, dt, self.strategy.clock.split(dt))
             outcome.steps.append(step)
             for ob in self.observers:
                 ob.on_step(step, self.strategy)

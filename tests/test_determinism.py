@@ -21,9 +21,16 @@ from explore_slam.config import build_config
 from explore_slam.experiment import run, write_run_folder
 
 #: result.json keys that are wall-clock measurements (DESIGN.md: "timings aside").
-TIMING_KEYS = ("decision_time_s", "decision_times_s", "wall_time_s")
+TIMING_KEYS = (
+    "decision_time_s",
+    "decision_times_s",
+    "wall_time_s",
+    "slam_time_s",
+    "map_time_s",
+    "planning_time_s",
+)
 #: steps.csv columns that are wall-clock measurements.
-TIMING_COLUMNS = ("decision_time_s",)
+TIMING_COLUMNS = ("decision_time_s", "slam_time_s", "map_time_s", "planning_time_s")
 #: tiny from start 1 with noise on: a loop the pose graph closes (dfs: 6 loop closures).
 WORLD, START, SEED = "tiny", 1, 3
 PLANNERS = ("dfs", "sf")

@@ -223,3 +223,22 @@ def test_slam_under_default_noise_ci_subset() -> None:
 @pytest.mark.parametrize("world", ["corridor", "hall"])
 def test_slam_under_default_noise_every_start(world: str) -> None:
     _slam_check([(world, s) for s in _starts(world)])
+
+
+@pytest.mark.parametrize("planner", ["dfs", "sf"])
+def test_decision_time_parts_add_up(planner: str) -> None:
+    """Decision time in three parts (DESIGN.md): slam, map and planning add up to it in every
+    step of steps.csv and in result.json's statistics; SF does no SLAM."""
+    res = _run("tiny", 1, planner, noise="default")
+    for row in res.steps:
+        parts = [row[f"{p}_time_s"] for p in ("slam", "map", "planning")]
+        assert min(parts) >= 0.0
+        assert sum(parts) == pytest.approx(row["decision_time_s"], rel=1e-9, abs=1e-12)
+    r = res.result
+    total = sum(r[f"{p}_time_s"]["mean"] for p in ("slam", "map", "planning"))
+    assert total == pytest.approx(r["decision_time_s"]["mean"], rel=1e-9)
+    assert r["map_time_s"]["max"] > 0.0 and r["planning_time_s"]["max"] > 0.0
+    if planner == "dfs":
+        assert r["slam_time_s"]["max"] > 0.0
+    else:
+        assert r["slam_time_s"]["max"] == 0.0

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import math
+import time
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Concatenate, ParamSpec, TypeVar
 
 import gtsam
 import numpy as np
@@ -15,6 +18,64 @@ from explore_slam.completion import Completion, FrontierGroup, check_completion,
 from explore_slam.config import GridConfig, RunConfig
 from explore_slam.grid import GridFrame, OccupancyGrid
 from explore_slam.sim.lidar import Scan
+
+#: The parts of a decision's time (DESIGN.md): SLAM front end and pose graph; local maps,
+#: merges and global-map upkeep; frontiers, tree, target and path.
+SLAM, MAP, PLANNING = "slam", "map", "planning"
+PARTS = (SLAM, MAP, PLANNING)
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+_S = TypeVar("_S", bound="Strategy")
+
+
+class PartClock:
+    """Wall time of one decision split into :data:`PARTS`, each section counted exclusively:
+    a section nested in another is taken out of the outer one, so the parts add up."""
+
+    def __init__(self) -> None:
+        self.parts = dict.fromkeys(PARTS, 0.0)
+        self._open: list[list[Any]] = []
+
+    def reset(self) -> None:
+        self.parts = dict.fromkeys(PARTS, 0.0)
+
+    @contextmanager
+    def part(self, name: str) -> Iterator[None]:
+        frame: list[Any] = [name, time.perf_counter(), 0.0]
+        self._open.append(frame)
+        try:
+            yield
+        finally:
+            self._open.pop()
+            dt = time.perf_counter() - frame[1]
+            self.parts[name] += dt - frame[2]
+            if self._open:
+                self._open[-1][2] += dt
+
+    def split(self, total_s: float) -> dict[str, float]:
+        """The parts of a decision that took ``total_s``: what no section claimed is planning
+        (frontiers, tree, target and path are what is left), so the three add up to it."""
+        out = dict(self.parts)
+        out[PLANNING] = max(0.0, total_s - out[SLAM] - out[MAP])
+        return out
+
+
+def timed(
+    part: str,
+) -> Callable[[Callable[Concatenate[_S, _P], _R]], Callable[Concatenate[_S, _P], _R]]:
+    """Count a strategy method's wall time in ``part`` of the decision time."""
+
+    def wrap(fn: Callable[Concatenate[_S, _P], _R]) -> Callable[Concatenate[_S, _P], _R]:
+        @functools.wraps(fn)
+        def inner(self: _S, *args: _P.args, **kwargs: _P.kwargs) -> _R:
+            with self.clock.part(part):
+                return fn(self, *args, **kwargs)
+
+        return inner
+
+    return wrap
+
 
 #: Kinds of decision: go down to a child, up to the parent, to a visited node on the way to a
 #: node elsewhere in the tree, to an SF goal, or stop.
@@ -134,6 +195,8 @@ class Strategy(ABC):
     looks at the very map that is written; None: a frame around the arrivals."""
 
     def __init__(self) -> None:
+        self.clock = PartClock()
+        """The parts of the decision being made (reset by the explorer at each arrival)."""
         self.tried_xy: list[tuple[float, float]] = []
         """Places (estimate frame) set out for to see a frontier the completion check found."""
         self.dropped: dict[str, int] = {}

@@ -60,6 +60,9 @@ from explore_slam.slam.scan_match import match_scan, window_from_covariance
 from explore_slam.strategies.base import (
     DONE,
     DOWN,
+    MAP,
+    PLANNING,
+    SLAM,
     UP,
     VIA,
     Arrival,
@@ -67,6 +70,7 @@ from explore_slam.strategies.base import (
     Strategy,
     assemble,
     integrate,
+    timed,
 )
 from explore_slam.tree import FrontierTree, NodeState, PredictedEdge, format_loop
 
@@ -217,7 +221,7 @@ class LocalTreeStrategy(Strategy):
             self._odometry.append(gtsam.Pose2())
             node = self.tree.add_root().id
             self.key_node.append(node)
-            self.graph.optimize()
+            self._optimize()
             self._visit_new(node, key, scan, info)
             info.kind = "start"
         else:
@@ -230,7 +234,7 @@ class LocalTreeStrategy(Strategy):
             self.tree.add_edge_plus(self.current, node, distance_m)
             if pending.kind == DOWN:
                 self.previous = self.current
-                self.graph.optimize()
+                self._optimize()
                 self._visit_new(node, key, scan, info)
                 info.kind = "new"
             else:
@@ -244,6 +248,11 @@ class LocalTreeStrategy(Strategy):
         self._last_scan = scan
         return decision, info
 
+    @timed(SLAM)
+    def _optimize(self) -> None:
+        self.graph.optimize()
+
+    @timed(SLAM)
     def _add_leg(
         self,
         key: int,
@@ -291,6 +300,7 @@ class LocalTreeStrategy(Strategy):
         self.graph.add_odometry(key - 1, key, total, distance_m, cov, floor_sigmas=floor)
 
     # ---------------------------------------------------------- new nodes
+    @timed(MAP)
     def _visit_new(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
         # The grid is a patch of the estimate frame's cell lattice as it stood when the node
         # was made (its pose in the node's frame is est^-1), so rendering maps together later
@@ -439,6 +449,7 @@ class LocalTreeStrategy(Strategy):
         self.count_drop("the frontier of an unvisited child already", len(segments) - len(kept))
         return kept
 
+    @timed(PLANNING)
     def _register_children(self, node: int, info: Arrival, revisit: bool = False) -> None:
         """Register one child per frontier segment, with its predicted edge Edge-.
 
@@ -566,6 +577,7 @@ class LocalTreeStrategy(Strategy):
         return kept
 
     # ------------------------------------------------------------ revisits
+    @timed(SLAM)
     def _revisit(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
         """Arrival at a visited node (child to parent): the induced loop closure.
 
@@ -591,6 +603,7 @@ class LocalTreeStrategy(Strategy):
         if self.cfg.frontier.cross_check == "neighbours":
             self._register_children(node, info, revisit=True)
 
+    @timed(SLAM)
     def _register_leg(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
         """A second measurement of the leg's Edge+: the new node's scan against its parent's map.
 
@@ -609,6 +622,7 @@ class LocalTreeStrategy(Strategy):
         self._refresh()
         info.extra["leg_match_score"] = match.score
 
+    @timed(SLAM)
     def _chance_loop(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
         """A new node that lands where a visited node already is: verify by scan match."""
         parent = self.tree.nodes[node].parent
@@ -627,6 +641,7 @@ class LocalTreeStrategy(Strategy):
             self._close(other, seq, node, "chance", match, key, info)
             return
 
+    @timed(SLAM)
     def _match(self, node: int, key: int, scan: Scan) -> LoopMeasurement | None:
         """Match the arrival scan against ``node``'s map: where is the robot in its frame?"""
         # Endpoints pushed like the mapped hits, so they meet the map's wall cells squarely.
@@ -703,6 +718,7 @@ class LocalTreeStrategy(Strategy):
             return None
         return r.pose, without_degenerate(r.covariance * s.icp_cov_scale, DEGENERATE_RATIO)
 
+    @timed(SLAM)
     def _register_neighbours(self, key: int, scan: Scan, info: Arrival, skip: set[int]) -> None:
         """Register arrival ``key`` by ICP with the nearest visited nodes not in ``skip``.
 
@@ -764,6 +780,7 @@ class LocalTreeStrategy(Strategy):
         predicted = self.graph.between(self.node_key[node], key)
         return _within_gate(predicted, prior_cov, measured, match_cov, self.cfg.slam)
 
+    @timed(MAP)
     def _close(
         self,
         revisited: int,
@@ -803,6 +820,7 @@ class LocalTreeStrategy(Strategy):
             if math.hypot(p.x() - here.x(), p.y() - here.y()) <= reach:
                 info.n_retired += self._revalidate(n)
 
+    @timed(MAP)
     def _refresh(self) -> None:
         """Bring the map DB's node poses up to the pose graph's, for the nodes that moved.
 
@@ -838,6 +856,7 @@ class LocalTreeStrategy(Strategy):
         frame = GridFrame.around(center, self.cfg.explorer.window_m / 2, self.res)
         return self.atlas.render_maps(maps, frame_pose, frame)
 
+    @timed(PLANNING)
     def _revalidate(self, node: int) -> int:
         """Retire unvisited children of ``node`` whose frontier is now known (after merges)."""
         children = self.tree.unvisited_children(node)
@@ -863,6 +882,7 @@ class LocalTreeStrategy(Strategy):
                 retired += 1
         return retired
 
+    @timed(PLANNING)
     def _decide(self, info: Arrival, scan: Scan | None = None) -> Decision:
         """The modified DFS (Sec. 4.1): down to the nearest reachable unvisited child by Edge-
         distance, else up to the parent while an ancestor still has an unvisited child.

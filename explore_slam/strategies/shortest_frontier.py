@@ -72,6 +72,7 @@ from explore_slam.sim.lidar import Scan
 from explore_slam.strategies.base import (
     DONE,
     GOAL,
+    MAP,
     Arrival,
     Decision,
     Strategy,
@@ -326,8 +327,9 @@ class ShortestFrontierStrategy(Strategy):
         self._estimates.append(self.pose)
         self._scans.append(scan)
         info = Arrival(kind="start" if odometry is None else "goal")
-        self.grow_to(self.pose.x(), self.pose.y(), self.cfg.sensor.max_range_m + 1.0)
-        integrate(self.map, self.pose, scan, self.cfg.grid)
+        with self.clock.part(MAP):
+            self.grow_to(self.pose.x(), self.pose.y(), self.cfg.sensor.max_range_m + 1.0)
+            integrate(self.map, self.pose, scan, self.cfg.grid)
         return self._decide(info), info
 
     def grow_to(self, x: float, y: float, reach: float) -> None:

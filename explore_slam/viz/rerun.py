@@ -100,6 +100,9 @@ WEB_VIEWER_PORT = 9090
 #: The metrics plotted (entity ``metrics/<name>``) with their legend names.
 METRICS = {
     "decision_time_ms": "decision time (ms)",
+    "decision_time_ms/slam": "decision time: SLAM front end and pose graph (ms)",
+    "decision_time_ms/map": "decision time: local maps, merges, global map (ms)",
+    "decision_time_ms/planning": "decision time: frontiers, tree, target, path (ms)",
     "coverage": "coverage (fraction of reachable free cells)",
     "travel_distance_m": "travel distance, odometry (m)",
     "ate_m": "ATE RMSE of arrivals (m)",
@@ -488,6 +491,8 @@ class RerunObserver(Observer):
             self._log_sf_step(strategy)
         self._log_arrival_events(step, strategy)
         self._scalar("decision_time_ms", 1e3 * step.decision_time_s)
+        for part, seconds in step.parts_s.items():
+            self._scalar(f"decision_time_ms/{part}", 1e3 * seconds)
         if k == 0:  # then once after every move (on_move)
             self._scalar("travel_distance_m", 0.0)
         if self._coverage is not None:
