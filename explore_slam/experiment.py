@@ -88,6 +88,7 @@ class _Metrics(Observer):
                 "node": a.node if a.node is not None else "",
                 "decision": d.kind,
                 "target": d.target if d.target is not None else "",
+                "reason": d.reason,
                 "goal_x": round(d.goal_xy[0], 4) if d.goal_xy else "",
                 "goal_y": round(d.goal_xy[1], 4) if d.goal_xy else "",
                 "path_length_m": round(d.path_length_m, 4),
