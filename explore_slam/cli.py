@@ -838,6 +838,30 @@ def view(
         raise ExploreSlamError(f"the Rerun viewer exited with code {code}")
 
 
+# ------------------------------------------------------------------- report
+@app.command()
+def report(
+    sweep_dir: Annotated[Path, typer.Argument(help="A sweep folder (from `sweep --out DIR`).")],
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="Folder for report.md and its PNGs (default DIR/report)."),
+    ] = None,
+) -> None:
+    """Write report.md (the paper's tables beside ours, a verdict per claim) and its figures
+    (decision time per step, final maps, coverage vs travel, ATE and map accuracy) as PNGs."""
+    from explore_slam.report import require_matplotlib, write_report
+
+    require_matplotlib()  # one line naming the extra to install, exit 2
+    rep = write_report(sweep_dir, out)
+    counts = {True: 0, False: 0, None: 0}
+    for v in rep.verdicts:
+        counts[v.holds] += 1
+    typer.echo(
+        f"wrote {rep.markdown_path} and {len(rep.figures)} figures; claims: {counts[True]} hold, "
+        f"{counts[False]} do not, {counts[None]} undecided"
+    )
+
+
 def _parser_exceptions() -> tuple[
     tuple[type[BaseException], ...], tuple[type[BaseException], ...], tuple[type[Exception], ...]
 ]:
