@@ -44,6 +44,7 @@ from explore_slam.files import atomic_write
 from explore_slam.sweep import (
     _STARTS_PER_BLOCK,
     _TABLE_ROWS,
+    _fmt,
     _label,
     _mean,
     _percentile,
@@ -157,6 +158,10 @@ class SweepData:
         if rel not in self._steps:
             self._steps[rel] = load_steps(self.folder / rel)
         return self._steps[rel]
+
+    def decision_times(self, row: dict[str, Any]) -> list[float]:
+        """A finished run's decision time per step (s), from its ``steps.csv``."""
+        return [float(s["decision_time_s"]) for s in self.steps(row)]
 
     def runs(
         self, world: str | None = None, planner: str | None = None, start: int | None = None
@@ -334,7 +339,38 @@ def tables_markdown(data: SweepData) -> str:
         lines.append(f"### {world}{title.get(world, '')}")
         lines.append("")
         lines.append(world_table_markdown(data, world))
+        if world == PAPER_TABLE2_WORLD:
+            lines.append(paper_means_markdown(data))
     return "\n".join(lines)
+
+
+def paper_means_markdown(data: SweepData) -> str:
+    """Our means over the :data:`PAPER_TABLE2_WORLD` runs beside the paper's Table 2 means
+    over the same starts (the paper has starts 1-14), per planner; empty without such runs."""
+    world = PAPER_TABLE2_WORLD
+    starts = [s for s in data.starts.get(world, []) if 1 <= s <= len(PAPER_TABLE2["dfs"])]
+    planners = [p for p in data.planners if p in PAPER_TABLE2 and data.runs(world, p)]
+    if not starts or not planners:
+        return ""
+    head = ["Mean over starts " + ", ".join(map(str, starts))]
+    for p in planners:
+        head += [f"{_label(p)} ours", f"{_label(p)} paper"]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "|".join(["---:"] * (len(head) - 1)) + "|"]
+    for key in REPORT_KEYS:
+        label, fmt, dfs_only = _row_label(key)
+        cells = [label]
+        for p in planners:
+            if dfs_only and p != "dfs":
+                cells += ["–", "–"]
+                continue
+            mine = [r for r in data.runs(world, p) if int(r["start"]) in starts]
+            ours = _mean(_values(mine, key))
+            i = _PAPER_KEYS.index(key)
+            paper = _mean([PAPER_TABLE2[p][s - 1][i] for s in starts])
+            cells.append(_fmt(ours, fmt))
+            cells.append(_fmt(paper, fmt))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def totals_markdown(data: SweepData) -> str:
@@ -439,8 +475,8 @@ def world_verdicts(data: SweepData, world: str, a: str = "dfs", b: str = "sf") -
         )
     )
     # Figs. 11-12: DFS approximately constant, SF longer and longer.
-    qa = _median([q for r_ in ra if (q := quarter_ratio(_dt(data, r_))) is not None])
-    qb = _median([q for r_ in rb if (q := quarter_ratio(_dt(data, r_))) is not None])
+    qa = _median([q for r_ in ra if (q := quarter_ratio(data.decision_times(r_))) is not None])
+    qb = _median([q for r_ in rb if (q := quarter_ratio(data.decision_times(r_))) is not None])
     holds = None if qa is None or qb is None else qa <= FLAT_RATIO and qa < qb
     out.append(
         Verdict(
@@ -514,10 +550,6 @@ def world_verdicts(data: SweepData, world: str, a: str = "dfs", b: str = "sf") -
         )
     )
     return out
-
-
-def _dt(data: SweepData, row: dict[str, Any]) -> list[float]:
-    return [float(s["decision_time_s"]) for s in data.steps(row)]
 
 
 def verdicts(data: SweepData) -> list[Verdict]:
@@ -597,7 +629,7 @@ def figure_decision_time(data: SweepData) -> Figure:
     for i, world in enumerate(data.worlds):
         ax = axes[i][0]
         for p in data.planners:
-            series = [[1e3 * t for t in _dt(data, r)] for r in data.runs(world, p)]
+            series = [[1e3 * t for t in data.decision_times(r)] for r in data.runs(world, p)]
             if not series:
                 continue
             x, med, lo, hi = _band(series)

@@ -45,7 +45,18 @@ def test_notebook_runs_headless_on_a_small_sweep(
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
     out = tmp_path / "sweep"
-    res = sweep(SweepSpec(worlds=["tiny"], starts=[1], planners=["dfs", "sf"], seeds=[0], out=out))
+    # The corridor (the paper's Table 2 world) from two starts, short runs: every table,
+    # verdict and figure of the report, and the comparison with the paper's numbers.
+    spec = SweepSpec(
+        worlds=["corridor"],
+        starts=[1, 2],
+        planners=["dfs", "sf"],
+        seeds=[0],
+        config_data={"explorer": {"max_steps": 12}},
+        out=out,
+        jobs=2,
+    )
+    res = sweep(spec)
     assert res.ok
     rrd = out / "run.rrd"
     replay = importlib.util.find_spec("rerun_notebook") is not None
@@ -84,11 +95,20 @@ def test_notebook_runs_headless_on_a_small_sweep(
         for o in outs
         if o["output_type"] in ("display_data", "execute_result")
     )
-    assert "2 finished runs, 0 failed" in text
-    assert "| Method | DFS | SF |" in markdown and "# of measurements" in markdown
+    assert "4 finished runs, 0 failed" in text
+    assert "| Method | DFS | SF | DFS | SF |" in markdown and "# of measurements" in markdown
+    # The paper comparison ran: its Table 2 rows per start and its means beside ours.
+    assert "paper comparison: shown" in text
+    assert "| # of measurements, paper | 25 | 25 | 25 | 25 |" in markdown
+    assert "| Mean over starts 1, 2 | DFS ours | DFS paper | SF ours | SF paper |" in markdown
+    assert "## Verdicts" in markdown and "DFS travels" in markdown
     if importlib.util.find_spec("matplotlib") is not None:
+        drawn = ["decision_time", "map_corridor", "coverage", "accuracy"]
+        assert f"figures drawn: {drawn}" in text
         pngs = [o for o in outs if "image/png" in o.get("data", {})]
-        assert len(pngs) >= 3  # decision time per step, coverage vs travel, ATE/accuracy
+        assert len(pngs) == len(drawn)
+    else:
+        assert "figures drawn: []" in text
     if replay:
         assert f"replaying {rrd}" in text
         assert any("application/vnd.jupyter.widget-view+json" in o.get("data", {}) for o in outs)

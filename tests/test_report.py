@@ -95,7 +95,9 @@ def _per_start_cells(md: str, world: str) -> dict[tuple[str, int, str], str]:
     out: dict[tuple[str, int, str], str] = {}
     for table in _tables(_section(md, heading)):
         head, methods = table[0], table[1]
-        assert head[0] == "Starting position" and methods[0] == "Method"
+        if head[0] != "Starting position":
+            continue  # the means beside the paper's (checked on their own)
+        assert methods[0] == "Method"
         starts: list[int] = []
         for c in head[1:]:
             starts.append(int(c) if c else starts[-1])
@@ -159,6 +161,16 @@ def test_tables_equal_results_csv(sweep_dir: Path, written: rp.Report) -> None:
     assert corridor[("Travel distance (cells), paper", 1, "sf")] == "801"
     assert corridor[("Max. time (ms), paper", 2, "sf")] == "11180"
     assert corridor[("# of nodes, paper", 2, "sf")] == "–"
+    # Means over the same starts, ours from results.csv beside the paper's.
+    means = next(t for t in _tables(md) if t[0][0] == "Mean over starts 1, 2")
+    assert means[0][1:] == ["DFS ours", "DFS paper", "SF ours", "SF paper"]
+    travel = next(r for r in means if r[0] == "Travel distance (cells)")
+    ours = statistics.mean(
+        float(r["travel_distance_cells"])
+        for r in rows
+        if r["world"] == "corridor" and r["planner"] == "dfs"
+    )
+    assert travel[1] == f"{ours:.0f}" and travel[2] == f"{(913 + 1134) / 2:.0f}"
 
 
 def test_paper_table2_agrees_with_the_papers_text() -> None:
