@@ -51,6 +51,7 @@ from explore_slam.sweep import (
     load_results,
     load_steps,
     planner_totals,
+    world_slug,
 )
 
 if TYPE_CHECKING:
@@ -460,14 +461,16 @@ def world_verdicts(data: SweepData, world: str, a: str = "dfs", b: str = "sf") -
         )
     )
     # Table 2: "the longest computation time ... 4.66 s; ... SF ... 24.68 s".
-    max_a, max_b = max(_values(ra, "decision_time_s.max")), max(_values(rb, "decision_time_s.max"))
+    max_a = max(_values(ra, "decision_time_s.max"), default=None)
+    max_b = max(_values(rb, "decision_time_s.max"), default=None)
     r = ratio(max_a, max_b)
     pr = max(t[4] for t in PAPER_TABLE2["dfs"]) / max(t[4] for t in PAPER_TABLE2["sf"])
     out.append(
         Verdict(
             world,
             f"{A}'s longest decision is shorter than {B}'s",
-            f"{A} max decision time {fmt(r)} x {B}'s ({max_a * 1e3:.1f} vs {max_b * 1e3:.1f} ms;"
+            f"{A} max decision time {fmt(r)} x {B}'s ({fmt(max_a and max_a * 1e3, '{:.1f}')} vs "
+            f"{fmt(max_b and max_b * 1e3, '{:.1f}')} ms;"
             f" the paper: 4.66 vs 24.68 s, {pr:.2f} x)",
             None if r is None else r < 1.0,
             r,
@@ -826,14 +829,10 @@ def figures(data: SweepData) -> dict[str, Figure]:
     require_matplotlib()
     out = {"decision_time": figure_decision_time(data)}
     for world in data.worlds:
-        out[f"map_{_slug(world)}"] = figure_map(data, world)
+        out[f"map_{world_slug(world)}"] = figure_map(data, world)
     out["coverage"] = figure_coverage(data)
     out["accuracy"] = figure_accuracy(data)
     return out
-
-
-def _slug(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "._-" else "_" for c in name)
 
 
 def figure_png(fig: Figure) -> bytes:
@@ -884,10 +883,10 @@ def report_markdown(data: SweepData, found: Sequence[Verdict], pngs: Sequence[st
         "## Figures",
         "",
     ]
+    by_stem = {f"map_{world_slug(w)}": w for w in data.worlds}
     for stem in pngs:
-        if stem.startswith("map_"):
-            row = map_run(data, stem[4:]) if stem[4:] in data.worlds else None
-            where = f" ({row['folder']})" if row is not None else ""
+        if stem in by_stem:
+            where = f" ({map_run(data, by_stem[stem])['folder']})"
             caption = (
                 f"Final estimated map of one run{where} (the paper's Figs. 8-10): nodes at their "
                 "estimated poses, tree edges parent to child, the true path through the arrivals."
