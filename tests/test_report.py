@@ -246,26 +246,25 @@ def test_decision_time_parts_are_drawn_when_steps_carry_them(
     sweep_dir: Path, tmp_path: Path
 ) -> None:
     data = rp.load_sweep(sweep_dir)
-    assert not rp.decision_parts_present(data)
-    assert len(rp.figure_decision_time(data).axes) == len(WORLDS)
+    assert rp.decision_parts_present(data)
+    fig = rp.figure_decision_time(data)
+    assert len(fig.axes) == 2 * len(WORLDS)
+    labels = {t.get_text() for ax in fig.axes for t in (ax.get_legend().get_texts())}
+    assert {"DFS slam", "DFS map", "DFS planning", "SF planning"} <= labels
+    # Steps without the parts (a sweep from before they were recorded): one panel a world.
     copy = tmp_path / "sweep"
     shutil.copytree(sweep_dir, copy, ignore=shutil.ignore_patterns("*.pgm"))
+    parts = {"slam_time_s", "map_time_s", "planning_time_s"}
     for steps_csv in copy.glob("runs/*/*/start*/seed*/steps.csv"):
         with open(steps_csv, newline="") as f:
-            steps = list(csv.DictReader(f))
-        for s in steps:
-            t = float(s["decision_time_s"])
-            s.update(slam_time_s=0.2 * t, map_time_s=0.3 * t, planning_time_s=0.5 * t)
+            steps = [{k: v for k, v in row.items() if k not in parts} for row in csv.DictReader(f)]
         with open(steps_csv, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(steps[0]))
             w.writeheader()
             w.writerows(steps)
-    parts = rp.load_sweep(copy)
-    assert rp.decision_parts_present(parts)
-    fig = rp.figure_decision_time(parts)
-    assert len(fig.axes) == 2 * len(WORLDS)
-    labels = {t.get_text() for ax in fig.axes for t in (ax.get_legend().get_texts())}
-    assert {"DFS slam", "DFS map", "DFS planning", "SF planning"} <= labels
+    bare = rp.load_sweep(copy)
+    assert not rp.decision_parts_present(bare)
+    assert len(rp.figure_decision_time(bare).axes) == len(WORLDS)
 
 
 def _cli(args: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
