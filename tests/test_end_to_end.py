@@ -175,7 +175,8 @@ def test_noise_default_dfs_corrects_drift() -> None:
 def test_same_seed_same_result() -> None:
     a = run(parse_config({"world": "tiny", "start": 3, "planner": "dfs", "seed": 5})).result
     b = run(parse_config({"world": "tiny", "start": 3, "planner": "dfs", "seed": 5})).result
-    for key in ("decision_time_s", "decision_times_s", "wall_time_s"):
+    timings = ("decision_time_s", "decision_times_s", "wall_time_s")
+    for key in (*timings, "slam_time_s", "map_time_s", "planning_time_s"):
         a.pop(key)
         b.pop(key)
     assert a == b
