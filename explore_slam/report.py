@@ -39,20 +39,16 @@ import yaml
 
 from explore_slam.errors import ExploreSlamError, RunFolderError
 from explore_slam.files import atomic_write
+from explore_slam.sweep import load_results, load_steps, world_slug
 
 # Shared with summary.md, so both name and format the paper's rows alike.
-from explore_slam.sweep import (
-    _STARTS_PER_BLOCK,
-    _TABLE_ROWS,
-    _fmt,
-    _label,
-    _mean,
-    _percentile,
-    load_results,
-    load_steps,
-    planner_totals,
-    world_slug,
-)
+from explore_slam.tables import STARTS_PER_BLOCK as _STARTS_PER_BLOCK
+from explore_slam.tables import TABLE_ROWS as _TABLE_ROWS
+from explore_slam.tables import format_value as _fmt
+from explore_slam.tables import mean_of as _mean
+from explore_slam.tables import percentile as _percentile
+from explore_slam.tables import planner_label as _label
+from explore_slam.tables import planner_totals
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

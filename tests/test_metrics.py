@@ -14,7 +14,7 @@ from explore_slam import experiment
 from explore_slam.config import build_config
 from explore_slam.grid import FREE, OCCUPIED, UNKNOWN
 from explore_slam.metrics import finite_or_none, map_accuracies, map_accuracy
-from explore_slam.sweep import summary_markdown
+from explore_slam.tables import summary_markdown
 
 X, F, U = OCCUPIED, FREE, UNKNOWN  # X: occupied
 

@@ -429,7 +429,7 @@ def _totals_table(md: str) -> dict[str, list[str]]:
 def test_per_planner_totals_known_answer() -> None:
     import numpy as np
 
-    from explore_slam.sweep import planner_totals, summary_markdown
+    from explore_slam.tables import planner_totals, summary_markdown
 
     covs = [0.99, 0.95, 1.0, 0.96, 0.98]
     rows: list[dict[str, Any]] = [
@@ -466,7 +466,7 @@ def test_per_planner_totals_known_answer() -> None:
 def test_summary_totals_match_results_csv_of_a_folder_sweep(tmp_path: Path) -> None:
     import numpy as np
 
-    from explore_slam.sweep import COVERAGE_TARGET
+    from explore_slam.tables import COVERAGE_TARGET
 
     d = tmp_path / "worlds"
     _tiny_copy(d, "tiny_copy")
