@@ -112,24 +112,34 @@ class World:
     ) -> np.ndarray:
         """Free cells the robot can reach from ``start_xy`` or touch with its body.
 
-        The robot's centre moves over cells with clearance of at least its radius plus
-        ``passage_margin_m`` (distance from the cell centre to the nearest obstacle cell's
-        centre minus half a cell, as :func:`explore_slam.navigation.traversable_mask` measures
-        it; outside the map counts as obstacle); the component holding the start, grown by
-        the radius and kept to free cells, is the space that coverage is measured on. Free
-        space elsewhere is excluded (and counted by :func:`explore_slam.metrics.coverage`).
+        The robot's centre moves over cells with clearance of at least its radius (distance
+        from the cell centre to the nearest obstacle cell's centre minus half a cell, as
+        :func:`explore_slam.navigation.traversable_mask` measures it; outside the map counts
+        as obstacle), and passes between places only where the clearance is at least the
+        radius plus ``passage_margin_m``: the component of such cells holding the start (or
+        nearest to it, where the start itself stands tighter), grown by the radius plus the
+        margin (so the free cells up to the walls count) and kept to the start's own free
+        space, is the space that coverage is measured on. Free space elsewhere is excluded
+        (and counted by :func:`explore_slam.metrics.coverage`).
         """
         dist = ndimage.distance_transform_edt(np.pad(self.free, 1))[1:-1, 1:-1]
         r_cells = robot_radius_m / self.resolution
-        cspace = dist - 0.5 >= r_cells + passage_margin_m / self.resolution - 1e-9
-        labels, _ = ndimage.label(cspace, structure=np.ones((3, 3)))
+        m_cells = passage_margin_m / self.resolution
         rc = self.frame.xy_to_cell(np.array([start_xy]))[0]
-        lab = labels[rc[0], rc[1]]
-        if lab == 0:
+        plain, _ = ndimage.label(dist - 0.5 >= r_cells - 1e-9, structure=np.ones((3, 3)))
+        own = plain[rc[0], rc[1]]
+        if own == 0:
             return np.zeros_like(self.occupied)
-        centres = labels == lab
-        grown = ndimage.distance_transform_edt(~centres) <= r_cells + 0.5
-        return grown & self.free
+        mine = plain == own
+        body = ndimage.distance_transform_edt(~mine) <= r_cells + 0.5
+        tight = mine & (dist - 0.5 >= r_cells + m_cells - 1e-9)
+        if m_cells <= 0.0 or not tight.any():
+            return body & self.free
+        labels, _ = ndimage.label(tight, structure=np.ones((3, 3)))
+        _, (ri, ci) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+        centres = labels == labels[ri[rc[0], rc[1]], ci[rc[0], rc[1]]]
+        grown = ndimage.distance_transform_edt(~centres) <= r_cells + m_cells + 0.5
+        return grown & body & self.free
 
 
 def _clearance_at(occupied: np.ndarray, rc: np.ndarray, radius_cells: float) -> float:

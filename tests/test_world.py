@@ -595,3 +595,24 @@ def test_load_world_takes_a_procedural_spec() -> None:
     assert load_world("campus:x4").occupied.shape == procedural_world("campus:x4").occupied.shape
     with pytest.raises(WorldError, match="unknown procedural world"):
         load_world("nosuch:seed=1")
+
+
+def test_reachable_free_with_a_passage_margin_needs_room_to_spare_in_doors() -> None:
+    """RES = 0.05 m: a margin of one cell closes a door that leaves the disc less than a cell
+    on each side, and still counts every free cell of the start's own room up to its walls."""
+    margin = RES
+    tight, wide = two_rooms(9), two_rooms(11)  # centre clearance 4.5 and 5.5 cells, radius 4
+    plain = tight.reachable_free(LEFT_START, RADIUS)
+    assert plain[:, 33:].any()  # the disc fits
+    reach = tight.reachable_free(LEFT_START, RADIUS, passage_margin_m=margin)
+    assert not reach[:, 33:].any()  # but not with a cell to spare
+    # The left room as without the margin, up to its walls, but for a few cells deep in its
+    # corners (a disc never fills a corner, and one kept off the walls reaches less of it).
+    assert not (reach & ~plain).any()
+    assert np.array_equal(reach[4:-4, :30], plain[4:-4, :30])
+    assert (plain & ~reach)[:, :30].sum() <= 12
+    assert wide.reachable_free(LEFT_START, RADIUS, passage_margin_m=margin)[:, 33:].any()
+    # A start tighter than the margin still counts the space it can get out into.
+    corner = (0.275, 0.275)  # 4.5 cells from two walls: fits, but not with the margin
+    near = tight.reachable_free(corner, RADIUS, passage_margin_m=margin)
+    assert np.array_equal(near, reach)
