@@ -4,8 +4,12 @@ At a node's first visit (Sec. 2-3): its scan becomes its own local map; frontier
 detected on it and cross-checked against the merge of the current, parent and previous
 maps (Fig. 3); one child per segment is registered with its predicted edge Edge-.
 The modified DFS (Sec. 4.1, Fig. 6) goes to the nearest unvisited child by Edge-
-distance, else back up to the parent (inducing a child-to-parent loop closure), never
-to a sibling, and stops when no unvisited node is left. Every arrival adds a pose to the
+distance, else back up to the parent (inducing a child-to-parent loop closure) while an
+ancestor still has an unvisited child, never to a sibling; an unvisited node elsewhere in
+the tree is reached by hops between visited nodes along Edge+ (``via``). When no unvisited
+node is left, the completion check (:mod:`explore_slam.completion`) looks once at the whole
+map; what it finds becomes a child of the visited node nearest to it, and the run stops only
+when nothing reachable is left. Every arrival adds a pose to the
 GTSAM pose graph; a revisit adds a loop factor from a scan match, after which
 Algorithm 1 merges the loop nodes' maps and unvisited children whose frontier became
 known are retired.
@@ -144,8 +148,6 @@ class LocalTreeStrategy(Strategy):
         self.key_node: list[int] = []
         self._odometry: list[gtsam.Pose2] = []
         self._pending: Decision | None = None
-        self._continued: set[int] = set()
-        """Children the completion check registered (their goal is its approach, exactly)."""
         self._legs: dict[int, np.ndarray] = {}
         """Down-leg waypoints per child, in its parent's frame, to retrace if planning fails."""
         self.last_frontiers: FrontierResult | None = None
@@ -915,10 +917,7 @@ class LocalTreeStrategy(Strategy):
                 region = None
                 if child.frontier_xy is not None:
                     region = child.frontier_xy @ to_grid[:2, :2].T + to_grid[:2, 2]
-                exact = child.id in self._continued
-                path = self._plan(
-                    window, start, (float(goal[0]), float(goal[1])), region, exact=exact
-                )
+                path = self._plan(window, start, (float(goal[0]), float(goal[1])), region)
                 if path is None:
                     self._retire(child.id, "unreachable", info)
                     continue
@@ -976,22 +975,12 @@ class LocalTreeStrategy(Strategy):
         start: tuple[float, float],
         goal: tuple[float, float],
         region: np.ndarray | None = None,
-        exact: bool = False,
     ) -> Path | None:
         """:func:`~explore_slam.navigation.plan` on the most cautious mask that reaches the goal
         (:func:`~explore_slam.completion.safe_masks`: the disc off unknown cells with the
-        clearance margin, then without the margin, then wherever the disc fits).
-
-        ``exact``: the goal itself (within a cell and a half) or nothing, as for the approach
-        the completion check chose (elsewhere within the tolerance may see nothing new)."""
+        clearance margin, then the tight margin, then wherever the disc fits)."""
         radius = self.cfg.motion.robot_radius_m
         nav = self.cfg.navigation
-        if exact:
-            near = 1.5 * self.res
-            nav = nav.model_copy(
-                update={"goal_tolerance_m": near, "fallback_goal_tolerance_m": near}
-            )
-            region = None
         for _, mask in safe_masks(window.tristate(), self.res, radius, nav):
             path = plan(window, start, goal, radius, nav, traversable=mask, region_xy=region)
             if path is not None:
@@ -1093,7 +1082,6 @@ class LocalTreeStrategy(Strategy):
             float(np.hypot(rel[0], rel[1])),
         )
         child = self.tree.add_child(at, edge, frontier_xy=local.reshape(-1, 2))
-        self._continued.add(child.id)
         info.n_new_children += 1
         self.events.append(f"node {child.id} registered at node {at} by the completion check")
         return Decision(
