@@ -350,18 +350,3 @@ def test_child_whose_frontier_became_known_after_a_merge_is_retired() -> None:
         xy = np.array([parent.transformFrom(gtsam.Point2(*p)) for p in child.frontier_xy])
         rc = world.frame.xy_to_cell(xy)
         assert (res.map_tristate[rc[:, 0], rc[:, 1]] != -1).mean() >= 0.95
-
-
-def test_fuse_takes_each_direction_from_the_measurement_that_knows_it() -> None:
-    from explore_slam.strategies.local_tree import _fuse
-
-    truth = gtsam.Pose2(1.0, 0.2, 0.1)
-    # a: precise across (y) and in heading, blind along x (a corridor); b: the other way round.
-    a = truth.compose(gtsam.Pose2(0.3, 0.0, 0.0))
-    cov_a = np.diag([1.0, 1e-6, 1e-6])
-    b = truth.compose(gtsam.Pose2(0.0, 0.1, 0.05))
-    cov_b = np.diag([1e-6, 1.0, 1.0])
-    fused, cov = _fuse(a, cov_a, b, cov_b)
-    err = truth.between(fused)
-    assert abs(err.x()) < 0.01 and abs(err.y()) < 0.01 and abs(err.theta()) < 0.01
-    assert np.all(np.sqrt(np.diag(cov)) < 0.01)

@@ -22,7 +22,6 @@ in the room). ``paper`` keeps registration exactly as Sec. 3.1 describes.
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 from collections.abc import Iterator, Mapping, Sequence
@@ -35,7 +34,7 @@ import numpy as np
 
 from explore_slam.atlas import Atlas
 from explore_slam.completion import safe_masks
-from explore_slam.config import RunConfig, SlamConfig
+from explore_slam.config import RunConfig
 from explore_slam.frontier import (
     FrontierResult,
     Segment,
@@ -47,14 +46,8 @@ from explore_slam.frontier import (
 from explore_slam.grid import GridFrame, OccupancyGrid
 from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
-from explore_slam.slam.icp import (
-    DEGENERATE_RATIO,
-    ReferenceScan,
-    prepare,
-    register,
-    without_degenerate,
-)
-from explore_slam.slam.odometry import leg_covariance, propagate
+from explore_slam.slam.frontend import FrontEnd
+from explore_slam.slam.icp import ReferenceScan, prepare
 from explore_slam.slam.pose_graph import PoseGraph
 from explore_slam.slam.scan_match import match_scan, window_from_covariance
 from explore_slam.strategies.base import (
@@ -137,6 +130,7 @@ class LocalTreeStrategy(Strategy):
         self.tree = FrontierTree()
         self.atlas = Atlas(config.grid)
         self.graph = PoseGraph(config.slam)
+        self.frontend = FrontEnd(config.slam, config.motion, config.sensor.range_sigma_m)
         self.loops: list[LoopClosure] = []
         self.current: int | None = None
         self.previous: int | None = None
@@ -262,42 +256,19 @@ class LocalTreeStrategy(Strategy):
         scan: Scan,
         pending: Decision,
     ) -> None:
-        """The odometry factor of the leg that ended at arrival ``key``.
-
-        Wheel odometry with the motion model's covariance of the leg as planned (its turns
-        weigh most), or, with scans along the leg, laser odometry: each consecutive pair of
-        the departure scan, the trail and the arrival scan registered by ICP from their
-        wheel-odometry offset (a pair ICP cannot register keeps its wheel odometry and the
-        motion model's covariance), composed with its covariance propagated.
-        """
-        motion = self.cfg.motion
-        if not self.wants_trail or self._last_scan is None or not trail:
-            cov = leg_covariance(pending.departure, pending.waypoints, motion)
-            self.graph.add_odometry(key - 1, key, odometry, distance_m, cov)
-            return
-        s = self.cfg.slam
-        chain = [(gtsam.Pose2(), self._last_scan), *trail, (odometry, scan)]
-        points = [c[1].points() for c in chain]
-        total = gtsam.Pose2()
-        cov = np.zeros((3, 3))
-        for i, ((o1, _), (o2, _)) in enumerate(itertools.pairwise(chain)):
-            guess = o1.between(o2)
-            step = guess
-            q = leg_covariance(gtsam.Pose2(), np.array([[guess.x(), guess.y()]]), motion)
-            found = self._registration(points[i + 1], points[i], guess)
-            if found is not None:
-                pose, c_icp = found
-                if _within_gate(guess, q * s.trail_gate_inflation, pose, c_icp, s):
-                    step, q = _fuse(pose, c_icp, guess, q)
-            cov = propagate(cov, step, q)
-            total = total.compose(step)
-        # The laser leg is floored like a registration, or like the wheel odometry where that
-        # is tighter (exact under ``noise: off``).
-        floor = np.minimum(
-            [s.icp_sigma_xy_m, s.icp_sigma_xy_m, s.icp_sigma_theta_rad],
-            [s.odom_sigma_xy_floor_m, s.odom_sigma_xy_floor_m, s.odom_sigma_theta_floor_rad],
+        """The odometry factor of the leg that ended at arrival ``key``
+        (:meth:`FrontEnd.add_leg`: laser odometry along the trail, else wheel odometry)."""
+        self.frontend.add_leg(
+            self.graph,
+            key,
+            odometry,
+            distance_m,
+            pending.departure,
+            pending.waypoints,
+            self._last_scan if self.wants_trail else None,
+            trail,
+            scan,
         )
-        self.graph.add_odometry(key - 1, key, total, distance_m, cov, floor_sigmas=floor)
 
     # ---------------------------------------------------------- new nodes
     @timed(MAP)
@@ -692,31 +663,15 @@ class LocalTreeStrategy(Strategy):
     ) -> tuple[gtsam.Pose2, np.ndarray, np.ndarray] | None:
         """ICP of ``scan`` against ``node``'s own scan from ``guess`` (the arrival in the node's
         frame): ``(pose, covariance, floor sigmas)`` if it passes ``slam.icp_*``, else None."""
-        s = self.cfg.slam
         ref = self._refs.get(node)
         if ref is None:
             if node not in self._scans:
                 return None
             ref = self._refs[node] = prepare(self._scans[node].points())
-        found = self._registration(scan.points(), ref, guess)
+        found = self.frontend.register(scan.points(), ref, guess)
         if found is None:
             return None
-        floor = np.array([s.icp_sigma_xy_m, s.icp_sigma_xy_m, s.icp_sigma_theta_rad])
-        return found[0], found[1], floor
-
-    def _registration(
-        self, points: np.ndarray, reference: np.ndarray | ReferenceScan, guess: gtsam.Pose2
-    ) -> tuple[gtsam.Pose2, np.ndarray] | None:
-        """ICP of ``points`` against ``reference`` from ``guess``: the pose and its covariance
-        (scaled by ``slam.icp_cov_scale``, degenerate directions emptied) if the registration
-        passes ``slam.icp_*`` (converged, enough pairs, small residual), else None."""
-        s = self.cfg.slam
-        r = register(points, reference, guess, s.icp_max_distance_m, self.cfg.sensor.range_sigma_m)
-        if r is None or not r.converged:
-            return None
-        if r.inlier_fraction < s.icp_min_inliers or r.rmse_m > s.icp_max_rmse_m:
-            return None
-        return r.pose, without_degenerate(r.covariance * s.icp_cov_scale, DEGENERATE_RATIO)
+        return found[0], found[1], self.frontend.icp_floor
 
     @timed(SLAM)
     def _register_neighbours(self, key: int, scan: Scan, info: Arrival, skip: set[int]) -> None:
@@ -769,16 +724,11 @@ class LocalTreeStrategy(Strategy):
         node: int,
         key: int,
     ) -> bool:
-        """Chi-square gate of a match against the pose graph's prediction.
-
-        Innovation ``xi = Logmap(predicted^-1 * measured)`` (x, y in the frame of the arrival,
-        then heading; metres, radians), with ``predicted = graph.between(node, key)``; its
-        covariance is the prediction's (``prior_cov``, :meth:`PoseGraph.between_covariance`)
-        plus the match's. A match farther than ``slam.match_gate_chi2`` (squared Mahalanobis
-        distance) is an alias of the repeated structure, not a measurement of this pose.
-        """
-        predicted = self.graph.between(self.node_key[node], key)
-        return _within_gate(predicted, prior_cov, measured, match_cov, self.cfg.slam)
+        """Chi-square gate of a match of arrival ``key`` in ``node``'s frame against the pose
+        graph's prediction (:meth:`FrontEnd.consistent`)."""
+        return self.frontend.consistent(
+            self.graph, self.node_key[node], key, prior_cov, measured, match_cov
+        )
 
     @timed(MAP)
     def _close(
@@ -1168,43 +1118,6 @@ def _apply(pose: gtsam.Pose2, xy: tuple[float, float] | np.ndarray) -> tuple[flo
     """A point of ``pose``'s frame in the outer frame."""
     p = pose.transformFrom(gtsam.Point2(float(xy[0]), float(xy[1])))
     return (float(p[0]), float(p[1]))
-
-
-def _fuse(
-    a: gtsam.Pose2, cov_a: np.ndarray, b: gtsam.Pose2, cov_b: np.ndarray
-) -> tuple[gtsam.Pose2, np.ndarray]:
-    """Two independent measurements of one relative pose, fused by their information (linearised
-    at ``a``; covariances in GTSAM's tangent convention): a registration that leaves a direction
-    undetermined (:func:`~explore_slam.slam.icp.without_degenerate`) takes it from the other."""
-    eps = 1e-12 * np.eye(3)
-    info_a = np.linalg.inv(np.asarray(cov_a, dtype=float) + eps)
-    info_b = np.linalg.inv(np.asarray(cov_b, dtype=float) + eps)
-    cov = np.linalg.inv(info_a + info_b)
-    xi_b = np.asarray(gtsam.Pose2.Logmap(a.between(b)), dtype=float)
-    xi = cov @ (info_b @ xi_b)
-    return a.compose(gtsam.Pose2.Expmap(xi)), np.asarray(0.5 * (cov + cov.T))
-
-
-def _within_gate(
-    predicted: gtsam.Pose2,
-    predicted_cov: np.ndarray,
-    measured: gtsam.Pose2,
-    measured_cov: np.ndarray,
-    config: SlamConfig,
-) -> bool:
-    """Chi-square test of ``measured`` against ``predicted`` (GTSAM's tangent convention):
-    the squared Mahalanobis distance of their offset under the sum of the two covariances is
-    at most ``match_gate_chi2``. The gate of every scan match against the pose graph, and of a
-    trail step's laser odometry against its wheel odometry (ICP sliding along a corridor or
-    pairing a thin wall's faces is refused). The sum is regularised by 1e-12 (m^2, rad^2): under
-    ``noise: off`` a trail step's covariances are all but singular."""
-    xi = np.asarray(gtsam.Pose2.Logmap(predicted.between(measured)), dtype=float)
-    s = np.asarray(predicted_cov, dtype=float) + np.asarray(measured_cov, dtype=float)
-    try:
-        d2 = float(xi @ np.linalg.solve(s + 1e-12 * np.eye(3), xi))
-    except np.linalg.LinAlgError:
-        return False
-    return bool(np.isfinite(d2) and d2 <= config.match_gate_chi2)
 
 
 def _near(a: gtsam.Pose2, b: gtsam.Pose2, xy_m: float, theta_rad: float) -> bool:

@@ -1,0 +1,226 @@
+"""The SLAM front end every planner shares: laser odometry, registration, verification.
+
+What a strategy needs to turn scans and wheel odometry into pose-graph factors, whatever it
+does with the corrected poses afterwards:
+
+* :meth:`FrontEnd.add_leg`: the odometry factor of one leg, by laser odometry along the
+  leg's trail scans (ICP of each consecutive pair, gated against wheel odometry and fused
+  with it) or, without a trail, wheel odometry with the motion model's covariance;
+* :meth:`FrontEnd.register`: ICP of a scan against a reference scan from a guess, with the
+  acceptance checks of ``slam.icp_*``;
+* :meth:`FrontEnd.consistent`: the chi-square gate of a measured relative pose against the
+  pose graph's prediction;
+* :meth:`FrontEnd.register_with`: an arrival registered by ICP against earlier arrivals'
+  scans from the graph's prediction, each registration that passes both added as a robust
+  factor.
+
+Frames and conventions are those of :mod:`explore_slam.slam.pose_graph`: ``gtsam.Pose2`` in
+metres and radians, covariances (3, 3) in GTSAM's tangent convention (x, y in the frame of
+the later pose, then heading).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import gtsam
+import numpy as np
+
+from explore_slam.config import MotionConfig, SlamConfig
+from explore_slam.sim.lidar import Scan
+from explore_slam.slam.icp import (
+    DEGENERATE_RATIO,
+    ReferenceScan,
+    register,
+    without_degenerate,
+)
+from explore_slam.slam.odometry import leg_covariance, propagate
+from explore_slam.slam.pose_graph import PoseGraph
+
+__all__ = ["FrontEnd", "fuse", "within_gate"]
+
+
+def fuse(
+    a: gtsam.Pose2, cov_a: np.ndarray, b: gtsam.Pose2, cov_b: np.ndarray
+) -> tuple[gtsam.Pose2, np.ndarray]:
+    """Two independent measurements of one relative pose, fused by their information (linearised
+    at ``a``; covariances in GTSAM's tangent convention): a registration that leaves a direction
+    undetermined (:func:`~explore_slam.slam.icp.without_degenerate`) takes it from the other."""
+    eps = 1e-12 * np.eye(3)
+    info_a = np.linalg.inv(np.asarray(cov_a, dtype=float) + eps)
+    info_b = np.linalg.inv(np.asarray(cov_b, dtype=float) + eps)
+    cov = np.linalg.inv(info_a + info_b)
+    xi_b = np.asarray(gtsam.Pose2.Logmap(a.between(b)), dtype=float)
+    xi = cov @ (info_b @ xi_b)
+    return a.compose(gtsam.Pose2.Expmap(xi)), np.asarray(0.5 * (cov + cov.T))
+
+
+def within_gate(
+    predicted: gtsam.Pose2,
+    predicted_cov: np.ndarray,
+    measured: gtsam.Pose2,
+    measured_cov: np.ndarray,
+    config: SlamConfig,
+) -> bool:
+    """Chi-square test of ``measured`` against ``predicted`` (GTSAM's tangent convention):
+    the squared Mahalanobis distance of their offset under the sum of the two covariances is
+    at most ``match_gate_chi2``. The gate of every scan match against the pose graph, and of a
+    trail step's laser odometry against its wheel odometry (ICP sliding along a corridor or
+    pairing a thin wall's faces is refused). The sum is regularised by 1e-12 (m^2, rad^2): under
+    ``noise: off`` a trail step's covariances are all but singular."""
+    xi = np.asarray(gtsam.Pose2.Logmap(predicted.between(measured)), dtype=float)
+    s = np.asarray(predicted_cov, dtype=float) + np.asarray(measured_cov, dtype=float)
+    try:
+        d2 = float(xi @ np.linalg.solve(s + 1e-12 * np.eye(3), xi))
+    except np.linalg.LinAlgError:
+        return False
+    return bool(np.isfinite(d2) and d2 <= config.match_gate_chi2)
+
+
+class FrontEnd:
+    """Laser odometry, ICP registration and gating for one run (stateless but for its config).
+
+    ``slam`` and ``motion`` are the run's sections; ``range_sigma_m`` the scanner's range
+    noise (metres), which sets ICP's pairing distance floor.
+    """
+
+    def __init__(self, slam: SlamConfig, motion: MotionConfig, range_sigma_m: float):
+        self.slam = slam
+        self.motion = motion
+        self.range_sigma_m = float(range_sigma_m)
+
+    @property
+    def icp_floor(self) -> np.ndarray:
+        """Floor sigmas (x, y, heading) of an ICP factor: ``slam.icp_sigma_*``."""
+        s = self.slam
+        return np.array([s.icp_sigma_xy_m, s.icp_sigma_xy_m, s.icp_sigma_theta_rad])
+
+    # ------------------------------------------------------------ legs
+    def add_leg(
+        self,
+        graph: PoseGraph,
+        key: int,
+        odometry: gtsam.Pose2,
+        distance_m: float,
+        departure: gtsam.Pose2,
+        waypoints: np.ndarray,
+        last_scan: Scan | None = None,
+        trail: Sequence[tuple[gtsam.Pose2, Scan]] = (),
+        scan: Scan | None = None,
+    ) -> None:
+        """The odometry factor ``key - 1 -> key`` of the leg that ended at arrival ``key``.
+
+        Wheel odometry with the motion model's covariance of the leg as planned (from
+        ``departure`` through ``waypoints``, estimate frame; its turns weigh most), or, with
+        scans along the leg (``last_scan`` at the departure, the ``trail`` with each scan's
+        odometry from the departure, ``scan`` at the arrival), laser odometry: each
+        consecutive pair registered by ICP from their wheel-odometry offset (a pair ICP
+        cannot register, or whose registration fails the chi-square gate against the wheel
+        odometry with its covariance times ``slam.trail_gate_inflation``, keeps its wheel
+        odometry and the motion model's covariance; one that passes is fused with it),
+        composed with its covariance propagated.
+        """
+        motion = self.motion
+        if last_scan is None or scan is None or not trail:
+            cov = leg_covariance(departure, waypoints, motion)
+            graph.add_odometry(key - 1, key, odometry, distance_m, cov)
+            return
+        total, cov = self.laser_leg(last_scan, trail, odometry, scan)
+        s = self.slam
+        # The laser leg is floored like a registration, or like the wheel odometry where that
+        # is tighter (exact under ``noise: off``).
+        floor = np.minimum(
+            self.icp_floor,
+            [s.odom_sigma_xy_floor_m, s.odom_sigma_xy_floor_m, s.odom_sigma_theta_floor_rad],
+        )
+        graph.add_odometry(key - 1, key, total, distance_m, cov, floor_sigmas=floor)
+
+    def laser_leg(
+        self,
+        last_scan: Scan,
+        trail: Sequence[tuple[gtsam.Pose2, Scan]],
+        odometry: gtsam.Pose2,
+        scan: Scan,
+    ) -> tuple[gtsam.Pose2, np.ndarray]:
+        """The leg's relative pose and covariance (3, 3) by laser odometry (:meth:`add_leg`)."""
+        s = self.slam
+        chain = [(gtsam.Pose2(), last_scan), *trail, (odometry, scan)]
+        points = [c[1].points() for c in chain]
+        total = gtsam.Pose2()
+        cov = np.zeros((3, 3))
+        for i, ((o1, _), (o2, _)) in enumerate(itertools.pairwise(chain)):
+            guess = o1.between(o2)
+            step = guess
+            q = leg_covariance(gtsam.Pose2(), np.array([[guess.x(), guess.y()]]), self.motion)
+            found = self.register(points[i + 1], points[i], guess)
+            if found is not None:
+                pose, c_icp = found
+                if within_gate(guess, q * s.trail_gate_inflation, pose, c_icp, s):
+                    step, q = fuse(pose, c_icp, guess, q)
+            cov = propagate(cov, step, q)
+            total = total.compose(step)
+        return total, cov
+
+    # ---------------------------------------------------- registration
+    def register(
+        self, points: np.ndarray, reference: np.ndarray | ReferenceScan, guess: gtsam.Pose2
+    ) -> tuple[gtsam.Pose2, np.ndarray] | None:
+        """ICP of ``points`` against ``reference`` from ``guess``: the pose and its covariance
+        (scaled by ``slam.icp_cov_scale``, degenerate directions emptied) if the registration
+        passes ``slam.icp_*`` (converged, enough pairs, small residual), else None."""
+        s = self.slam
+        r = register(points, reference, guess, s.icp_max_distance_m, self.range_sigma_m)
+        if r is None or not r.converged:
+            return None
+        if r.inlier_fraction < s.icp_min_inliers or r.rmse_m > s.icp_max_rmse_m:
+            return None
+        return r.pose, without_degenerate(r.covariance * s.icp_cov_scale, DEGENERATE_RATIO)
+
+    def consistent(
+        self,
+        graph: PoseGraph,
+        i: int,
+        j: int,
+        prior_cov: np.ndarray,
+        measured: gtsam.Pose2,
+        match_cov: np.ndarray,
+    ) -> bool:
+        """Chi-square gate of a measurement of pose ``j`` in frame ``i`` against the graph.
+
+        Innovation ``xi = Logmap(predicted^-1 * measured)`` (x, y in the frame of ``j``,
+        then heading; metres, radians), with ``predicted = graph.between(i, j)``; its
+        covariance is the prediction's (``prior_cov``, :meth:`PoseGraph.between_covariance`)
+        plus the match's. A match farther than ``slam.match_gate_chi2`` (squared Mahalanobis
+        distance) is an alias of a repeated structure, not a measurement of this pose.
+        """
+        return within_gate(graph.between(i, j), prior_cov, measured, match_cov, self.slam)
+
+    def register_with(
+        self,
+        graph: PoseGraph,
+        key: int,
+        points: np.ndarray,
+        references: Sequence[tuple[int, ReferenceScan]],
+    ) -> int:
+        """Register arrival ``key``'s scan (``points`` (n, 2), its robot frame) by ICP with
+        the scans of earlier arrivals, ``(their key, their prepared scan)``, each from the
+        graph's prediction; each registration that passes ICP's checks and
+        :meth:`consistent` adds a robust factor (floored by :attr:`icp_floor`). The graph is
+        optimised first, so predictions include every factor so far, but not after. Returns
+        how many factors were added."""
+        if not references:
+            return 0
+        graph.optimize()
+        added = 0
+        for k, ref in references:
+            prior = graph.between_covariance(k, key)
+            found = self.register(points, ref, graph.between(k, key))
+            if found is None:
+                continue
+            pose, cov = found
+            if not self.consistent(graph, k, key, prior, pose, cov):
+                continue
+            graph.add_loop(k, key, pose, cov, self.icp_floor)
+            added += 1
+        return added

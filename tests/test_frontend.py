@@ -1,0 +1,159 @@
+"""The shared SLAM front end (slam/frontend.py): information fusion, the chi-square gate,
+laser odometry along a leg against wheel odometry, and registration of an arrival with
+earlier scans into the pose graph."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from explore_slam.config import MotionConfig, SensorConfig, SlamConfig
+from explore_slam.sim.lidar import Lidar, Scan
+from explore_slam.slam.frontend import FrontEnd, fuse, within_gate
+from explore_slam.slam.icp import prepare
+from explore_slam.slam.pose_graph import PoseGraph
+from explore_slam.world import World
+
+RES = 0.05
+RANGE_SIGMA = 0.01
+
+
+def room_world() -> World:
+    """12 x 10 m room with 0.2 m walls and a few boxes (True = obstacle)."""
+    occ = np.zeros((200, 240), dtype=bool)
+    occ[:4, :] = occ[-4:, :] = occ[:, :4] = occ[:, -4:] = True
+    for r, c, h, w in ((40, 50, 20, 10), (120, 150, 10, 30), (150, 60, 15, 15), (60, 180, 30, 8)):
+        occ[r : r + h, c : c + w] = True
+    return World("room", occ, RES, (0.0, 0.0))
+
+
+def _scan(world: World, pose: gtsam.Pose2, rng: np.random.Generator) -> Scan:
+    return Lidar(SensorConfig(range_sigma_m=RANGE_SIGMA)).scan(world, pose, rng)
+
+
+def _frontend() -> FrontEnd:
+    return FrontEnd(SlamConfig(), MotionConfig(), RANGE_SIGMA)
+
+
+def _err(a: gtsam.Pose2, b: gtsam.Pose2) -> tuple[float, float]:
+    d = a.between(b)
+    return math.hypot(d.x(), d.y()), abs(d.theta())
+
+
+def test_fuse_takes_each_direction_from_the_measurement_that_knows_it() -> None:
+    truth = gtsam.Pose2(1.0, 0.2, 0.1)
+    # a: precise across (y) and in heading, blind along x (a corridor); b: the other way round.
+    a = truth.compose(gtsam.Pose2(0.3, 0.0, 0.0))
+    cov_a = np.diag([1.0, 1e-6, 1e-6])
+    b = truth.compose(gtsam.Pose2(0.0, 0.1, 0.05))
+    cov_b = np.diag([1e-6, 1.0, 1.0])
+    fused, cov = fuse(a, cov_a, b, cov_b)
+    err = truth.between(fused)
+    assert abs(err.x()) < 0.01 and abs(err.y()) < 0.01 and abs(err.theta()) < 0.01
+    assert np.all(np.sqrt(np.diag(cov)) < 0.01)
+
+
+def test_gate_is_the_chi_square_of_the_offset_under_both_covariances() -> None:
+    cfg = SlamConfig()  # 11.34: the 99% quantile for 3 degrees of freedom
+    predicted = gtsam.Pose2(2.0, 0.0, 0.0)
+    prior = np.diag([0.1**2, 0.1**2, 0.05**2])
+    tight = np.eye(3) * 1e-8
+
+    def gate(dx: float, dy: float, dth: float) -> bool:
+        measured = predicted.compose(gtsam.Pose2(dx, dy, dth))
+        return within_gate(predicted, prior, measured, tight, cfg)
+
+    assert gate(0.0, 0.0, 0.0) and gate(0.1, 0.0, 0.0) and gate(0.0, 0.3, 0.0)
+    assert not gate(0.0, 0.0, 0.2)  # four sigmas in heading: d2 = 16
+    assert not gate(0.25, 0.25, 0.0)  # d2 = 12.5
+    # The match's own covariance widens the gate.
+    wide = np.diag([0.1**2, 0.1**2, 0.05**2])
+    assert within_gate(predicted, prior, predicted.compose(gtsam.Pose2(0.0, 0.0, 0.2)), wide, cfg)
+
+
+def _leg(
+    seed: int,
+) -> tuple[list[gtsam.Pose2], list[gtsam.Pose2], list[Scan], gtsam.Pose2]:
+    """A 2 m leg in the room in 0.25 m steps: the true poses, the wheel odometry of each step
+    (biased in heading and length), the scans at the true poses, the departure."""
+    rng = np.random.default_rng(seed)
+    world = room_world()
+    start = gtsam.Pose2(3.0, 5.0, 0.1)
+    truth = [start.compose(gtsam.Pose2(0.25 * k, 0.0, 0.0)) for k in range(9)]
+    odo = [gtsam.Pose2(0.25 * 1.04, 0.0, 0.006) for _ in range(8)]
+    scans = [_scan(world, p, rng) for p in truth]
+    return truth, odo, scans, start
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_laser_odometry_beats_biased_wheel_odometry(seed: int) -> None:
+    truth, odo, scans, _ = _leg(seed)
+    fe = _frontend()
+    total = gtsam.Pose2()
+    trail = []
+    for k, step in enumerate(odo[:-1]):
+        total = total.compose(step)
+        trail.append((total, scans[k + 1]))
+    wheel = total.compose(odo[-1])
+    laser, cov = fe.laser_leg(scans[0], trail, wheel, scans[-1])
+    rel = truth[0].between(truth[-1])
+    e_wheel, e_laser = _err(rel, wheel), _err(rel, laser)
+    assert e_wheel[0] > 0.08 and e_wheel[1] > 0.045
+    assert e_laser[0] < 0.02 and e_laser[1] < 0.01
+    assert np.all(np.linalg.eigvalsh(cov) > 0.0)
+
+
+def test_leg_without_a_trail_is_wheel_odometry() -> None:
+    fe = _frontend()
+    g = PoseGraph(SlamConfig())
+    g.add_prior(0, gtsam.Pose2())
+    odometry = gtsam.Pose2(1.0, 0.2, 0.3)
+    waypoints = np.array([[0.0, 0.0], [1.0, 0.2]])
+    fe.add_leg(g, 1, odometry, 1.02, gtsam.Pose2(), waypoints)
+    g.optimize()
+    assert _err(g.pose(1), odometry)[0] < 1e-6
+    assert g.n_loops == 0
+
+
+def test_registration_with_earlier_scans_corrects_the_graph() -> None:
+    rng = np.random.default_rng(7)
+    world = room_world()
+    truth = [gtsam.Pose2(3.0, 5.0, 0.1), gtsam.Pose2(5.0, 5.5, 0.3), gtsam.Pose2(4.0, 4.5, -0.2)]
+    scans = [_scan(world, p, rng) for p in truth]
+    refs = [prepare(s.points()) for s in scans]
+    fe = _frontend()
+    g = PoseGraph(SlamConfig())
+    g.add_prior(0, truth[0].between(truth[0]))
+    off = gtsam.Pose2(0.15, -0.1, 0.04)  # the odometry of the second leg is off by this
+    wheel = np.diag([0.1**2, 0.1**2, 0.05**2])
+    g.add_odometry(0, 1, truth[0].between(truth[1]), 2.0, wheel)
+    g.add_odometry(1, 2, truth[1].between(truth[2]).compose(off), 1.4, wheel)
+    g.optimize()
+    before = _err(truth[0].between(truth[2]), g.pose(2))
+    assert before[0] > 0.1
+    added = fe.register_with(g, 2, scans[2].points(), [(0, refs[0]), (1, refs[1])])
+    assert added == 2
+    assert g.n_loops == 2
+    g.optimize()
+    after = _err(truth[0].between(truth[2]), g.pose(2))
+    assert after[0] < 0.02 and after[1] < 0.005
+
+
+def test_registration_refused_by_the_gate_adds_nothing() -> None:
+    rng = np.random.default_rng(8)
+    world = room_world()
+    truth = [gtsam.Pose2(3.0, 5.0, 0.1), gtsam.Pose2(3.5, 5.0, 0.1)]
+    scans = [_scan(world, p, rng) for p in truth]
+    fe = _frontend()
+    g = PoseGraph(SlamConfig())
+    g.add_prior(0, gtsam.Pose2())
+    # The graph is sure (1 mm, 1 mrad) of a relative pose 0.15 m off the truth: ICP finds
+    # the truth, and the gate refuses it.
+    sure = np.diag([1e-3**2, 1e-3**2, 1e-3**2])
+    odometry = truth[0].between(truth[1]).compose(gtsam.Pose2(0.15, 0.0, 0.0))
+    g.add_odometry(0, 1, odometry, 0.5, sure, floor_sigmas=np.array([1e-3, 1e-3, 1e-3]))
+    assert fe.register_with(g, 1, scans[1].points(), [(0, prepare(scans[0].points()))]) == 0
+    assert g.n_loops == 0
