@@ -119,8 +119,12 @@ class NavigationConfig(_Section):
 class SlamConfig(_Section):
     """The GTSAM pose graph and loop closing."""
 
+    mode: Literal["full", "odometry"] = "full"
+    """``full``: every planner runs the shared front end (laser odometry along each leg, scan
+    matching, the pose graph) and maps at the corrected poses; ``odometry``: no scan matching
+    at all, maps at the wheel-odometry poses (dead reckoning), for every planner."""
     enabled: bool = True
-    """Run the pose graph and loop closing (dfs); off uses odometry alone."""
+    """``false`` is the same as ``mode: odometry`` (kept for older configs)."""
     optimizer: Literal["isam2", "batch"] = "isam2"
     """Incremental ISAM2 or batch Levenberg-Marquardt."""
     prior_sigma_xy_m: float = Field(0.001, gt=0.0)
@@ -194,6 +198,11 @@ class SlamConfig(_Section):
     """Floor of an ICP factor's heading standard deviation, radians."""
     corrupt_loop_fraction: float = Field(0.0, ge=0.0, le=1.0)
     """Testing: fraction of loop measurements replaced by wrong ones on purpose."""
+
+    @property
+    def matching(self) -> bool:
+        """Whether scans are matched at all (``mode: full`` and ``enabled``)."""
+        return self.enabled and self.mode == "full"
 
 
 class ExplorerConfig(_Section):

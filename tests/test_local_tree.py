@@ -190,6 +190,19 @@ def test_dfs_invariants_hold_under_noise(seed: int) -> None:
     assert res.result["coverage"] >= MIN_COVERAGE
 
 
+@pytest.mark.parametrize("slam", [{"mode": "odometry"}, {"enabled": False}])
+def test_dfs_without_matching_is_dead_reckoning(slam: dict[str, object]) -> None:
+    """``slam.mode: odometry`` (or ``slam.enabled: false``): no scan matching at all."""
+    res, rec = _run({"world": "tiny", "start": 2, "noise": "default", "slam": slam})
+    _check_dfs(res, rec)
+    r = res.result
+    assert r["n_loop_closures"] == 0
+    assert r["ate_rmse_m"] == pytest.approx(r["odometry_ate_rmse_m"], abs=1e-9)
+    strategy = res.strategy
+    assert isinstance(strategy, LocalTreeStrategy)
+    assert strategy.graph.n_loops == 0 and not strategy.wants_trail
+
+
 def test_paper_cross_check_mode_completes_tiny() -> None:
     res, rec = _run(
         {"world": "tiny", "start": 1, "noise": "off", "frontier": {"cross_check": "paper"}}

@@ -198,7 +198,7 @@ class LocalTreeStrategy(Strategy):
     # -------------------------------------------------------------- arrival
     @property
     def wants_trail(self) -> bool:
-        return self.cfg.slam.enabled and self.cfg.slam.icp
+        return self.cfg.slam.matching and self.cfg.slam.icp
 
     def arrive(
         self,
@@ -288,12 +288,12 @@ class LocalTreeStrategy(Strategy):
         self._placed = np.vstack([self._placed, [[est.x(), est.y(), est.theta()]]])
         self.tree.mark_visited(node, map_id)
         self.node_key[node] = key
-        if self.cfg.slam.enabled and self.cfg.slam.register_legs and key > 0:
+        if self.cfg.slam.matching and self.cfg.slam.register_legs and key > 0:
             self._register_leg(node, key, scan, info)
         matched: set[int] = {node}
-        if self.cfg.slam.enabled and self.cfg.slam.chance_loops and key > 0:
+        if self.cfg.slam.matching and self.cfg.slam.chance_loops and key > 0:
             self._chance_loop(node, key, scan, info)
-        if self.cfg.slam.enabled and key > 0:
+        if self.cfg.slam.matching and key > 0:
             matched |= {self.key_node[i] for i in self.graph.loop_partners(key)}
             self._register_neighbours(key, scan, info, matched)
         self._register_children(node, info)
@@ -559,7 +559,7 @@ class LocalTreeStrategy(Strategy):
         assert child is not None
         self.previous = child
         self.graph.optimize()
-        if self.cfg.slam.enabled:
+        if self.cfg.slam.matching:
             match = self._match(node, key, scan)
             if match is None or not match.ok:
                 info.loop_score = match.score if match is not None else float("nan")
