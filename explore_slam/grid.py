@@ -170,6 +170,60 @@ class OccupancyGrid:
         )
 
 
+def accumulate_scan(
+    total: np.ndarray,
+    frame: GridFrame,
+    pose: gtsam.Pose2,
+    angles: np.ndarray,
+    ranges: np.ndarray,
+    hits: np.ndarray,
+    config: GridConfig,
+    hit_extension_m: float = 0.0,
+    sign: float = 1.0,
+) -> tuple[int, int, int, int]:
+    """Add (``sign = 1``) or take away (``sign = -1``) one scan's log-odds in ``total``,
+    float64 ``frame.shape``, without clamping: the same cells and increments as
+    :meth:`OccupancyGrid.integrate_scan`, so a map kept as this sum and clamped where it is
+    read can move a scan by taking it away at its old pose and adding it at its new one.
+
+    Returns the half-open cells ``(r0, r1, c0, c1)`` of ``total`` the scan may have touched.
+    """
+    if total.dtype != np.float64 or total.shape != frame.shape:
+        raise ValueError("total must be float64 of the frame's shape")
+    ranges = np.ascontiguousarray(ranges, dtype=np.float64)
+    res = frame.resolution
+    _integrate(
+        total,
+        float(pose.x()),
+        float(pose.y()),
+        float(pose.theta()),
+        np.ascontiguousarray(angles, dtype=np.float64),
+        ranges,
+        np.ascontiguousarray(hits, dtype=np.bool_),
+        frame.origin[0],
+        frame.origin[1],
+        res,
+        config.l_free,
+        config.l_occ,
+        config.l_min,
+        config.l_max,
+        float(hit_extension_m),
+        float(sign),
+        False,
+    )
+    # The kernel's own bounding box of the scan (``_integrate``).
+    max_r = float(ranges.max()) if ranges.size else 0.0
+    reach = (max_r + min(hit_extension_m, 0.49 * res)) / res + 2.0
+    gx = (pose.x() - frame.origin[0]) / res
+    gy = (pose.y() - frame.origin[1]) / res
+    rows, cols = frame.shape
+    r0 = max(0, math.floor(gy - reach))
+    r1 = min(rows, math.floor(gy + reach) + 1)
+    c0 = max(0, math.floor(gx - reach))
+    c1 = min(cols, math.floor(gx + reach) + 1)
+    return r0, max(r0, r1), c0, max(c0, c1)
+
+
 def entropy_of_logodds(logodds: np.ndarray) -> np.ndarray:
     """Eq. 1 in bits, from log-odds: the binary entropy of P(O) = sigmoid(logodds).
 
@@ -213,7 +267,11 @@ def _integrate(
     l_min: float,
     l_max: float,
     hit_ext: float = 0.0,
+    scale: float = 1.0,
+    clamp: bool = True,
 ) -> None:
+    """Add one scan's log-odds (times ``scale``) to ``logodds``, clamped to ``[l_min, l_max]``
+    after the update if ``clamp`` (:meth:`OccupancyGrid.integrate_scan`)."""
     rows, cols = logodds.shape
     n = angles.shape[0]
     # Bounding box of the scan, so the scratch marks stay small.
@@ -251,11 +309,12 @@ def _integrate(
             m = marks[rr, cc]
             if m == 0:
                 continue
-            v = logodds[r0 + rr, c0 + cc] + (l_occ if m == 2 else l_free)
-            if v < l_min:
-                v = l_min
-            elif v > l_max:
-                v = l_max
+            v = logodds[r0 + rr, c0 + cc] + scale * (l_occ if m == 2 else l_free)
+            if clamp:
+                if v < l_min:
+                    v = l_min
+                elif v > l_max:
+                    v = l_max
             logodds[r0 + rr, c0 + cc] = v
 
 

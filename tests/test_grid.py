@@ -19,6 +19,7 @@ from explore_slam.grid import (
     UNKNOWN,
     GridFrame,
     OccupancyGrid,
+    accumulate_scan,
     entropy_of_logodds,
 )
 
@@ -490,6 +491,45 @@ def test_integrate_matches_reference_random_scans(seed: int) -> None:
     hits = rng.random(n) < 0.6
     g.integrate_scan(gtsam.Pose2(*pose), angles, ranges, hits)
     check_against_reference(g, (pose[0], pose[1], gtsam.Pose2(*pose).theta()), angles, ranges, hits)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_unclamped_sum_adds_and_takes_away_what_integrate_scan_adds(seed: int) -> None:
+    """accumulate_scan: the same increments as integrate_scan, unclamped, in a box it reports;
+    taking a scan away at its pose leaves what the others put there."""
+    rng = np.random.default_rng(seed)
+    frame = GridFrame(0.1, (-1.3, 0.7), (37, 45))
+    total = np.zeros(frame.shape)
+    scans = []
+    for _ in range(3):
+        pose = gtsam.Pose2(
+            float(rng.uniform(-1.0, 3.0)), float(rng.uniform(1.0, 4.0)), float(rng.uniform(-3, 3))
+        )
+        n = 90
+        angles = np.sort(rng.uniform(-math.pi, math.pi, n))
+        ranges = rng.uniform(0.0, 3.0, n)
+        hits = rng.random(n) < 0.6
+        scans.append((pose, angles, ranges, hits))
+    for pose, angles, ranges, hits in scans:
+        one = OccupancyGrid.empty(frame)
+        one.integrate_scan(pose, angles, ranges, hits, 0.05)
+        before = total.copy()
+        r0, r1, c0, c1 = accumulate_scan(total, frame, pose, angles, ranges, hits, CFG, 0.05)
+        np.testing.assert_allclose(total - before, one.logodds, atol=1e-6)
+        outside = np.ones(frame.shape, dtype=bool)
+        outside[r0:r1, c0:c1] = False
+        assert not one.logodds[outside].any()
+    pose, angles, ranges, hits = scans[1]
+    accumulate_scan(total, frame, pose, angles, ranges, hits, CFG, 0.05, sign=-1.0)
+    rest = np.zeros(frame.shape)
+    for pose, angles, ranges, hits in (scans[0], scans[2]):
+        accumulate_scan(rest, frame, pose, angles, ranges, hits, CFG, 0.05)
+    np.testing.assert_allclose(total, rest, atol=1e-12)
+    # Unclamped: ten scans from one pose sum past the clamp.
+    many = np.zeros(frame.shape)
+    for _ in range(20):
+        accumulate_scan(many, frame, pose, angles, ranges, hits, CFG, 0.05)
+    assert many.min() < CFG.l_min and many.max() > CFG.l_max
 
 
 special_angles = st.sampled_from(
