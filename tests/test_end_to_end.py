@@ -56,6 +56,7 @@ def _run(
     noise: str = "off",
     seed: int = 0,
     cross_check: str = "neighbours",
+    slam_mode: str = "full",
 ) -> RunResult:
     cfg = parse_config(
         {
@@ -65,6 +66,7 @@ def _run(
             "noise": noise,
             "seed": seed,
             "frontier": {"cross_check": cross_check},
+            "slam": {"mode": slam_mode},
         }
     )
     return run(cfg)
@@ -199,9 +201,10 @@ def test_procedural_worlds_complete(planner: str) -> None:
 def _slam_check(cases: list[tuple[str, int]]) -> None:
     """The SLAM acceptance of DFS under the default noise, one seed: every run complete with
     coverage >= 0.99; median ATE at most half of odometry's; median map accuracy >= 0.95
-    and above SF's on the same runs."""
+    and above that of SF without scan matching (``slam.mode: odometry``, the paper's
+    baseline) on the same runs."""
     dfs = [_run(w, s, "dfs", noise="default").result for w, s in cases]
-    sf = [_run(w, s, "sf", noise="default").result for w, s in cases]
+    sf = [_run(w, s, "sf", noise="default", slam_mode="odometry").result for w, s in cases]
     for r in dfs:
         where = f"dfs on {r['world']} start {r['start']}"
         assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
@@ -229,7 +232,7 @@ def test_slam_under_default_noise_every_start(world: str) -> None:
 @pytest.mark.parametrize("planner", ["dfs", "sf"])
 def test_decision_time_parts_add_up(planner: str) -> None:
     """Decision time in three parts (DESIGN.md): slam, map and planning add up to it in every
-    step of steps.csv and in result.json's statistics; SF does no SLAM."""
+    step of steps.csv and in result.json's statistics; both run the SLAM front end."""
     res = _run("tiny", 1, planner, noise="default")
     for row in res.steps:
         parts = [row[f"{p}_time_s"] for p in ("slam", "map", "planning")]
@@ -239,7 +242,4 @@ def test_decision_time_parts_add_up(planner: str) -> None:
     total = sum(r[f"{p}_time_s"]["mean"] for p in ("slam", "map", "planning"))
     assert total == pytest.approx(r["decision_time_s"]["mean"], rel=1e-9)
     assert r["map_time_s"]["max"] > 0.0 and r["planning_time_s"]["max"] > 0.0
-    if planner == "dfs":
-        assert r["slam_time_s"]["max"] > 0.0
-    else:
-        assert r["slam_time_s"]["max"] == 0.0
+    assert r["slam_time_s"]["max"] > 0.0

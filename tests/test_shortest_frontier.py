@@ -1,4 +1,6 @@
-"""The SF baseline (Sec. 5.2): grouping, the growing global map, goal choice, a run on tiny."""
+"""The SF baseline (Sec. 5.2): grouping, the growing global map, goal choice, a run on tiny;
+the shared SLAM front end under it (``slam.mode``) and its global map kept on the corrected
+poses."""
 
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from explore_slam.navigation import (
     traversable_mask,
 )
 from explore_slam.sim.lidar import Lidar, Scan
+from explore_slam.strategies import shortest_frontier
 from explore_slam.strategies.base import Strategy
 from explore_slam.strategies.shortest_frontier import (
     ShortestFrontierStrategy,
@@ -294,3 +297,85 @@ def test_goals_never_repeat_a_scan_place(tiny_run: tuple[RunResult, _CheckChoice
         # Half a cell diagonal of slack: the rule is applied between cell centres.
         slack = strategy.res / math.sqrt(2.0) + 1e-3
         assert all(math.hypot(gx - x, gy - y) >= rad - 2 * slack for x, y in earlier)
+
+
+# ----------------------------------------------------------------------------- SLAM front end
+
+
+def _corridor(**kw: object) -> RunResult:
+    return run(parse_config({"world": "corridor", "start": 1, "planner": "sf", "seed": 0, **kw}))
+
+
+@pytest.fixture(scope="module")
+def corridor_full() -> RunResult:
+    return _corridor()
+
+
+@pytest.fixture(scope="module")
+def corridor_odometry() -> RunResult:
+    return _corridor(slam={"mode": "odometry"})
+
+
+def test_sf_maps_at_corrected_poses_under_noise(
+    corridor_full: RunResult, corridor_odometry: RunResult
+) -> None:
+    r, dead = corridor_full.result, corridor_odometry.result
+    assert r["status"] == "complete"
+    assert r["map_accuracy"] >= 0.95
+    assert r["map_accuracy"] > dead["map_accuracy"]
+    assert r["ate_rmse_m"] < 0.25 * r["odometry_ate_rmse_m"]
+    assert r["ate_rmse_m"] < 0.5 * dead["ate_rmse_m"]
+    strategy = corridor_full.strategy
+    assert isinstance(strategy, ShortestFrontierStrategy)
+    assert strategy.wants_trail and strategy.graph is not None
+    assert len(strategy.graph) == len(strategy.arrival_estimates())
+    assert strategy.graph.n_loops > 0  # arrivals registered with earlier ones
+    est = strategy.arrival_estimates()[-1]
+    assert strategy.estimate().equals(est, 1e-12)
+    assert strategy.n_moved_scans > 0
+
+
+def test_sf_without_matching_is_dead_reckoning(corridor_odometry: RunResult) -> None:
+    r = corridor_odometry.result
+    assert r["ate_rmse_m"] == r["odometry_ate_rmse_m"]
+    strategy = corridor_odometry.strategy
+    assert isinstance(strategy, ShortestFrontierStrategy)
+    assert strategy.graph is None and strategy.total is None and not strategy.wants_trail
+    assert max(s["slam_time_s"] for s in corridor_odometry.steps) == 0.0
+
+
+def test_patched_global_map_equals_a_rebuild(
+    corridor_full: RunResult, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    strategy = corridor_full.strategy
+    assert isinstance(strategy, ShortestFrontierStrategy)
+    assert strategy.total is not None
+    # Every scan sits in the map within the refresh tolerance of its arrival's estimate.
+    est = np.array([[p.x(), p.y(), p.theta()] for p in strategy.arrival_estimates()])
+    d = strategy.placed - est
+    d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
+    assert np.abs(d[:, :2]).max() <= 1e-3 and np.abs(d[:, 2]).max() <= 1e-4
+    # With no tolerance, every scan not exactly at its estimate is moved there; the map,
+    # patched scan by scan over the whole run, is then the one made afresh at those poses.
+    monkeypatch.setattr(shortest_frontier, "_REFRESH_M", 0.0)
+    monkeypatch.setattr(shortest_frontier, "_REFRESH_RAD", 0.0)
+    strategy.refresh()
+    rebuilt = strategy.rebuilt_total()
+    np.testing.assert_allclose(strategy.total, rebuilt, rtol=0.0, atol=1e-9)
+    g = strategy.cfg.grid
+    clamped = np.clip(rebuilt, g.l_min, g.l_max).astype(np.float32)
+    np.testing.assert_allclose(strategy.map.logodds, clamped, rtol=0.0, atol=1e-6)
+
+
+def test_sf_stays_exact_without_noise() -> None:
+    r = _corridor(noise="off").result
+    assert r["status"] == "complete"
+    assert r["ate_rmse_m"] < 1e-4
+    assert r["map_accuracy"] >= 0.99
+
+
+def test_sf_with_slam_is_deterministic(corridor_full: RunResult) -> None:
+    again = _corridor().result
+    keys = ("status", "coverage", "map_accuracy", "ate_rmse_m", "n_measurements", "n_nodes")
+    assert {k: again[k] for k in keys} == {k: corridor_full.result[k] for k in keys}
+    assert again["travel_distance_m"] == corridor_full.result["travel_distance_m"]

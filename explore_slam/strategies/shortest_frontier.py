@@ -6,9 +6,17 @@ frontiers are segmented into one frontier cell to reduce the computational time.
 
 One decision step (:meth:`ShortestFrontierStrategy.arrive`):
 
-1. The scan goes into a single global log-odds grid at the odometry pose (no loop closing,
-   as in the paper). The grid grows, in whole cells, whenever the sensor could reach past
-   its border, so a cell keeps its world position and content for the whole run.
+1. The shared SLAM front end (:mod:`explore_slam.slam.frontend`, ``slam.mode: full``): the
+   arrival becomes a pose-graph key, joined to the last by laser odometry along the leg's
+   trail scans, and registered by ICP with up to ``slam.neighbour_matches`` earlier
+   arrivals within ``slam.neighbour_range_m`` (robust, gated factors); the graph is
+   optimised. The scan goes into a single global log-odds grid at the arrival's corrected
+   pose, and the scans of earlier arrivals the optimisation moved are moved in the grid too
+   (:meth:`ShortestFrontierStrategy.refresh`), so the map follows the pose graph. With
+   ``slam.mode: odometry`` (the paper's baseline) there is no matching: the global map is
+   built at the wheel-odometry poses. The grid grows, in whole cells, whenever the sensor
+   could reach past its border, so a cell keeps its world position and content for the
+   whole run.
 2. Frontier cells: the same detector as the local maps (:func:`frontier_cells`, Sec. 3.1
    steps 1-2: Canny edges, Eq. 1-2 entropy window).
 3. Grouping (:func:`group_representatives`): touching frontier cells within
@@ -58,7 +66,7 @@ import numpy as np
 
 from explore_slam.config import RunConfig
 from explore_slam.frontier import frontier_cells
-from explore_slam.grid import FREE, UNKNOWN, GridFrame, OccupancyGrid
+from explore_slam.grid import FREE, UNKNOWN, GridFrame, OccupancyGrid, accumulate_scan
 from explore_slam.navigation import (
     START_SNAP_M,
     distance_field,
@@ -69,10 +77,14 @@ from explore_slam.navigation import (
     traversable_mask,
 )
 from explore_slam.sim.lidar import Scan
+from explore_slam.slam.frontend import FrontEnd
+from explore_slam.slam.icp import ReferenceScan, prepare
+from explore_slam.slam.pose_graph import PoseGraph
 from explore_slam.strategies.base import (
     DONE,
     GOAL,
     MAP,
+    SLAM,
     Arrival,
     Decision,
     Strategy,
@@ -85,6 +97,11 @@ log = logging.getLogger(__name__)
 #: Margin added around the needed area whenever the global grid grows, metres (growing in
 #: large steps keeps the number of re-allocations small).
 _GROW_MARGIN_M = 10.0
+
+#: A scan is moved in the global map when the pose graph moved its arrival by more than this,
+#: metres / radians (a hundredth of a cell: invisible in any rendering), as the dfs map DB.
+_REFRESH_M = 1e-3
+_REFRESH_RAD = 1e-4
 
 #: Slack on squared radii (cells^2), so that a distance of exactly the radius counts as within.
 _R2_EPS = 1e-9
@@ -277,11 +294,30 @@ class ShortestFrontierStrategy(Strategy):
         # The grid's lower-left corner as integer cell indices: origin = index * resolution.
         self._corner = (round(frame.origin[0] / self.res), round(frame.origin[1] / self.res))
         self.map = OccupancyGrid.empty(frame, config.grid)
-        """The global map, in the estimate frame (the start pose's frame)."""
+        """The global map, in the estimate frame (the start pose's frame). With the front end
+        on, the clamped view of :attr:`total`."""
         self.pose = gtsam.Pose2()
-        """The current odometry estimate (estimate frame)."""
-        self._estimates: list[gtsam.Pose2] = []
+        """The current estimate (estimate frame): the pose graph's, or dead reckoning."""
+        self.graph: PoseGraph | None = PoseGraph(config.slam) if config.slam.matching else None
+        """The pose graph of the arrivals (key k = arrival k), None with ``slam.mode:
+        odometry``."""
+        self.frontend = FrontEnd(config.slam, config.motion, config.sensor.range_sigma_m)
+        self.total: np.ndarray | None = None
+        """With the pose graph: the global map's log-odds as an unclamped sum of every scan's
+        at :attr:`placed` (float64, the shape of :attr:`map`), so a scan can be moved; the
+        map is its clamp to ``[grid.l_min, grid.l_max]``."""
+        if self.graph is not None:
+            self.total = np.zeros(self.map.shape, dtype=np.float64)
+        self.placed = np.zeros((0, 3))
+        """``(n, 3)`` ``[x, y, theta]``: the pose each arrival's scan is in the map at."""
+        self._odometry: list[gtsam.Pose2] = []
+        """Dead reckoning at every arrival (estimate frame)."""
+        self._pending: Decision | None = None
+        self._refs: dict[int, ReferenceScan] = {}
+        """Arrival scans prepared for ICP (search tree, normals), made on first use."""
         self._scans: list[Scan] = []
+        self.n_moved_scans = 0
+        """Scans moved in the global map after optimisations, in all (:meth:`refresh`)."""
         self._goals_xy: list[tuple[float, float]] = []
         self.last_frontier: np.ndarray | None = None
         """Frontier cells of the last decision, bool, the shape of :attr:`map` then."""
@@ -300,17 +336,23 @@ class ShortestFrontierStrategy(Strategy):
         return len(self._goals_xy)
 
     def arrival_estimates(self) -> list[gtsam.Pose2]:
-        return list(self._estimates)
+        if self.graph is None:
+            return list(self._odometry)
+        return [self.graph.pose(k) for k in range(len(self._odometry))]
 
     def estimate(self) -> gtsam.Pose2:
-        return self._estimates[-1]
+        return self.pose
 
     def odometry_estimates(self) -> list[gtsam.Pose2]:
-        return list(self._estimates)
+        return list(self._odometry)
+
+    @property
+    def wants_trail(self) -> bool:
+        return self.graph is not None and self.cfg.slam.icp
 
     def final_map(self, frame: GridFrame, frame_pose: gtsam.Pose2) -> OccupancyGrid:
-        """Every scan re-rasterised at its (odometry) pose over ``frame``."""
-        placed = list(enumerate(self._estimates))
+        """Every scan re-rasterised at its estimated pose over ``frame``."""
+        placed = list(enumerate(self.arrival_estimates()))
         return assemble(dict(enumerate(self._scans)), placed, frame, frame_pose, self.cfg.grid)
 
     # -------------------------------------------------------------- arrival
@@ -321,16 +363,156 @@ class ShortestFrontierStrategy(Strategy):
         distance_m: float,
         trail: Sequence[tuple[gtsam.Pose2, Scan]] = (),
     ) -> tuple[Decision, Arrival]:
-        # The paper's baseline: the global map at the odometry poses, no scan along the way.
-        if odometry is not None:
-            self.pose = self.pose.compose(odometry)
-        self._estimates.append(self.pose)
-        self._scans.append(scan)
         info = Arrival(kind="start" if odometry is None else "goal")
+        key = len(self._odometry)
+        if odometry is None:
+            self._odometry.append(gtsam.Pose2())
+        else:
+            self._odometry.append(self._odometry[-1].compose(odometry))
+        if self.graph is None:
+            # The paper's baseline: the global map at the odometry poses.
+            self.pose = self._odometry[-1]
+        else:
+            with self.clock.part(SLAM):
+                self._localise(key, scan, odometry, distance_m, trail, info)
+            self.pose = self.graph.pose(key)
+        self._scans.append(scan)
         with self.clock.part(MAP):
-            self.grow_to(self.pose.x(), self.pose.y(), self.cfg.sensor.max_range_m + 1.0)
-            integrate(self.map, self.pose, scan, self.cfg.grid)
-        return self._decide(info), info
+            info.extra["moved_scans"] = self.refresh()
+            self._place(scan, self.pose)
+        decision = self._decide(info)
+        self._pending = decision
+        return decision, info
+
+    def _localise(
+        self,
+        key: int,
+        scan: Scan,
+        odometry: gtsam.Pose2 | None,
+        distance_m: float,
+        trail: Sequence[tuple[gtsam.Pose2, Scan]],
+        info: Arrival,
+    ) -> None:
+        """Arrival ``key`` into the pose graph (the shared front end), optimised: the leg's
+        laser odometry (wheel odometry without a trail), then ICP registrations with the
+        nearest earlier arrivals (:meth:`neighbours`)."""
+        graph = self.graph
+        assert graph is not None
+        s = self.cfg.slam
+        if odometry is None:
+            graph.add_prior(key, gtsam.Pose2())
+            graph.optimize()
+            return
+        pending = self._pending
+        assert pending is not None
+        last = self._scans[-1] if self.wants_trail else None
+        self.frontend.add_leg(
+            graph,
+            key,
+            odometry,
+            distance_m,
+            pending.departure,
+            pending.waypoints,
+            last,
+            trail,
+            scan,
+        )
+        added = 0
+        if s.icp and s.neighbour_matches > 0:
+            graph.optimize()
+            refs = [(k, self._ref(k)) for k in self.neighbours(key)]
+            added = self.frontend.register_with(graph, key, scan.points(), refs)
+        graph.optimize()
+        info.extra["neighbour_factors"] = added
+
+    def neighbours(self, key: int) -> list[int]:
+        """Up to ``slam.neighbour_matches`` earlier arrivals whose estimates lie within
+        ``slam.neighbour_range_m`` of arrival ``key``'s, nearest first (then by key); not the
+        arrival just before it, which the leg's laser odometry joins already."""
+        assert self.graph is not None
+        s = self.cfg.slam
+        est = self.graph.pose_array()
+        if key < 2:
+            return []
+        d = np.hypot(est[: key - 1, 0] - est[key, 0], est[: key - 1, 1] - est[key, 1])
+        near = np.flatnonzero(d <= s.neighbour_range_m)
+        order = near[np.lexsort((near, d[near]))]
+        return [int(k) for k in order[: s.neighbour_matches]]
+
+    def _ref(self, key: int) -> ReferenceScan:
+        ref = self._refs.get(key)
+        if ref is None:
+            ref = self._refs[key] = prepare(self._scans[key].points())
+        return ref
+
+    # -------------------------------------------------------------- global map
+    def _place(self, scan: Scan, pose: gtsam.Pose2) -> None:
+        """The arrival's scan into the global map at ``pose`` (estimate frame)."""
+        self.grow_to(pose.x(), pose.y(), self.cfg.sensor.max_range_m + 1.0)
+        if self.total is None:
+            integrate(self.map, pose, scan, self.cfg.grid)
+        else:
+            self._accumulate(scan, pose, 1.0)
+        self.placed = np.vstack([self.placed, [[pose.x(), pose.y(), pose.theta()]]])
+
+    def _accumulate(self, scan: Scan, pose: gtsam.Pose2, sign: float) -> None:
+        """Add (``sign = 1``) or take away (-1) a scan in :attr:`total` and bring the clamped
+        map up to date where it touched."""
+        assert self.total is not None
+        g = self.cfg.grid
+        r0, r1, c0, c1 = accumulate_scan(
+            self.total,
+            self.map.frame,
+            pose,
+            scan.angles,
+            scan.ranges,
+            scan.hits,
+            g,
+            g.hit_extension_m,
+            sign,
+        )
+        self.map.logodds[r0:r1, c0:c1] = np.clip(self.total[r0:r1, c0:c1], g.l_min, g.l_max)
+
+    def refresh(self) -> int:
+        """Move in the global map the scans of the arrivals the pose graph moved by more than
+        ``_REFRESH_M`` / ``_REFRESH_RAD`` since they were placed: each is taken away at its
+        old pose and added at its new one, so the work follows the correction, not the size
+        of the map. Returns how many scans moved."""
+        if self.graph is None or not len(self.placed):
+            return 0
+        n = len(self.placed)
+        est = self.graph.pose_array()[:n]
+        d = est - self.placed
+        d[:, 2] = np.abs(np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2])))
+        big = (np.abs(d[:, :2]).max(axis=1) > _REFRESH_M) | (d[:, 2] > _REFRESH_RAD)
+        moved = np.flatnonzero(big)
+        reach = self.cfg.sensor.max_range_m + 1.0
+        for i in moved:
+            new = gtsam.Pose2(*map(float, est[i]))
+            self.grow_to(new.x(), new.y(), reach)
+            self._accumulate(self._scans[i], gtsam.Pose2(*map(float, self.placed[i])), -1.0)
+            self._accumulate(self._scans[i], new, 1.0)
+            self.placed[i] = est[i]
+        self.n_moved_scans += int(moved.size)
+        return int(moved.size)
+
+    def rebuilt_total(self) -> np.ndarray:
+        """:attr:`total` made afresh from every scan at its current estimate (float64, the
+        shape of :attr:`map`): what :meth:`refresh` keeps it equal to."""
+        out = np.zeros(self.map.shape, dtype=np.float64)
+        g = self.cfg.grid
+        for scan, pose in zip(self._scans, self.arrival_estimates(), strict=True):
+            accumulate_scan(
+                out,
+                self.map.frame,
+                pose,
+                scan.angles,
+                scan.ranges,
+                scan.hits,
+                g,
+                g.hit_extension_m,
+            )
+        return out
 
     def grow_to(self, x: float, y: float, reach: float) -> None:
         """Enlarge the global grid so it covers ``(x, y) +- reach`` (metres, estimate frame).
@@ -352,6 +534,10 @@ class ShortestFrontierStrategy(Strategy):
         dr1 = math.ceil((y + reach + grow - ymax) / res) if y + reach > ymax else 0
         new = np.zeros((rows + dr0 + dr1, cols + dc0 + dc1), dtype=np.float32)
         new[dr0 : dr0 + rows, dc0 : dc0 + cols] = self.map.logodds
+        if self.total is not None:
+            total = np.zeros(new.shape, dtype=np.float64)
+            total[dr0 : dr0 + rows, dc0 : dc0 + cols] = self.total
+            self.total = total
         self._corner = (self._corner[0] - dc0, self._corner[1] - dr0)
         origin = (self._corner[0] * res, self._corner[1] * res)
         frame = GridFrame(res, origin, (int(new.shape[0]), int(new.shape[1])))
@@ -367,7 +553,7 @@ class ShortestFrontierStrategy(Strategy):
         rows, cols = self.map.shape
         r0, r1, c0, c1 = window if window is not None else (0, rows, 0, cols)
         out = np.zeros((r1 - r0, c1 - c0), dtype=bool)
-        pts = [(p.x(), p.y()) for p in self._estimates] + self._goals_xy
+        pts = [(p.x(), p.y()) for p in self.arrival_estimates()] + self._goals_xy
         rad = self.cfg.sf.rescan_radius_m / self.res
         if rad <= 0.0 or not pts:
             return out
