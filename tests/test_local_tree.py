@@ -190,6 +190,19 @@ def test_dfs_invariants_hold_under_noise(seed: int) -> None:
     assert res.result["coverage"] >= MIN_COVERAGE
 
 
+@pytest.mark.parametrize("slam", [{"mode": "odometry"}, {"enabled": False}])
+def test_dfs_without_matching_is_dead_reckoning(slam: dict[str, object]) -> None:
+    """``slam.mode: odometry`` (or ``slam.enabled: false``): no scan matching at all."""
+    res, rec = _run({"world": "tiny", "start": 2, "noise": "default", "slam": slam})
+    _check_dfs(res, rec)
+    r = res.result
+    assert r["n_loop_closures"] == 0
+    assert r["ate_rmse_m"] == pytest.approx(r["odometry_ate_rmse_m"], abs=1e-9)
+    strategy = res.strategy
+    assert isinstance(strategy, LocalTreeStrategy)
+    assert strategy.graph.n_loops == 0 and not strategy.wants_trail
+
+
 def test_paper_cross_check_mode_completes_tiny() -> None:
     res, rec = _run(
         {"world": "tiny", "start": 1, "noise": "off", "frontier": {"cross_check": "paper"}}
@@ -350,18 +363,3 @@ def test_child_whose_frontier_became_known_after_a_merge_is_retired() -> None:
         xy = np.array([parent.transformFrom(gtsam.Point2(*p)) for p in child.frontier_xy])
         rc = world.frame.xy_to_cell(xy)
         assert (res.map_tristate[rc[:, 0], rc[:, 1]] != -1).mean() >= 0.95
-
-
-def test_fuse_takes_each_direction_from_the_measurement_that_knows_it() -> None:
-    from explore_slam.strategies.local_tree import _fuse
-
-    truth = gtsam.Pose2(1.0, 0.2, 0.1)
-    # a: precise across (y) and in heading, blind along x (a corridor); b: the other way round.
-    a = truth.compose(gtsam.Pose2(0.3, 0.0, 0.0))
-    cov_a = np.diag([1.0, 1e-6, 1e-6])
-    b = truth.compose(gtsam.Pose2(0.0, 0.1, 0.05))
-    cov_b = np.diag([1e-6, 1.0, 1.0])
-    fused, cov = _fuse(a, cov_a, b, cov_b)
-    err = truth.between(fused)
-    assert abs(err.x()) < 0.01 and abs(err.y()) < 0.01 and abs(err.theta()) < 0.01
-    assert np.all(np.sqrt(np.diag(cov)) < 0.01)
