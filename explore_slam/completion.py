@@ -58,6 +58,7 @@ __all__ = [
     "FrontierGroup",
     "check_completion",
     "frontier_mask",
+    "known_space_mask",
     "path_on_safest",
     "safe_masks",
     "tight_margin_m",
@@ -97,10 +98,10 @@ def safe_masks(
     tight = config.model_copy(update={"clearance_margin_m": tight_m, "unknown_clearance_m": 0.0})
     plain = config.model_copy(update={"unknown_clearance_m": 0.0})
     trav = traversable_mask(tri, resolution, robot_radius_m, plain)
-    yield "known space", _off_unknown(tri, trav, resolution, robot_radius_m)
+    yield "known space", known_space_mask(tri, trav, resolution, robot_radius_m)
     fits = traversable_mask(tri, resolution, robot_radius_m, tight)
     if config.clearance_margin_m > tight_m:
-        yield "known, tight", _off_unknown(tri, fits, resolution, robot_radius_m)
+        yield "known, tight", known_space_mask(tri, fits, resolution, robot_radius_m)
     yield "fits", fits
 
 
@@ -115,14 +116,21 @@ def tight_margin_m(resolution: float) -> float:
     return resolution / math.sqrt(2.0)
 
 
-def _off_unknown(
-    tri: np.ndarray, traversable: np.ndarray, resolution: float, robot_radius_m: float
+def known_space_mask(
+    tristate: np.ndarray, traversable: np.ndarray, resolution: float, robot_radius_m: float
 ) -> np.ndarray:
-    """The cells of ``traversable`` whose disc (radius plus half a cell diagonal, so a straight
-    segment between such cells keeps the disc there too) lies off every unknown cell."""
+    """The cells of ``traversable`` where the robot's disc cannot touch an unknown cell.
+
+    ``tristate`` int8 and ``traversable`` bool are ``(rows, cols)``; metres for the radius.
+    A robot driving a straight segment through traversable cells keeps its centre within
+    half a cell diagonal of some cell's centre, so a cell qualifies when every unknown
+    cell's square (and the outside of the grid) lies at least ``robot_radius_m +
+    resolution / sqrt(2)`` from its centre. Under exact odometry, such paths never touch a
+    wall the map has not seen.
+    """
     need = (robot_radius_m + resolution / math.sqrt(2.0)) / resolution + 0.5
-    known = np.zeros((tri.shape[0] + 2, tri.shape[1] + 2), dtype=np.uint8)
-    known[1:-1, 1:-1] = tri != UNKNOWN
+    known = np.zeros((tristate.shape[0] + 2, tristate.shape[1] + 2), dtype=np.uint8)
+    known[1:-1, 1:-1] = tristate != UNKNOWN  # the zero border: outside is unknown
     d = cv2.distanceTransform(known, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
     return np.ascontiguousarray(traversable & (d >= need))
 

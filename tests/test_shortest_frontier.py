@@ -10,6 +10,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from explore_slam.completion import known_space_mask
 from explore_slam.config import RunConfig, parse_config
 from explore_slam.experiment import RunResult, run
 from explore_slam.explorer import Observer, Step
@@ -21,13 +22,12 @@ from explore_slam.navigation import (
     traversable_mask,
 )
 from explore_slam.sim.lidar import Lidar, Scan
-from explore_slam.strategies import shortest_frontier
+from explore_slam.slam import pose_graph
 from explore_slam.strategies.base import Strategy
 from explore_slam.strategies.shortest_frontier import (
     ShortestFrontierStrategy,
     approach_cell,
     group_representatives,
-    known_space_mask,
 )
 from explore_slam.world import load_world
 
@@ -357,8 +357,8 @@ def test_patched_global_map_equals_a_rebuild(
     assert np.abs(d[:, :2]).max() <= 1e-3 and np.abs(d[:, 2]).max() <= 1e-4
     # With no tolerance, every scan not exactly at its estimate is moved there; the map,
     # patched scan by scan over the whole run, is then the one made afresh at those poses.
-    monkeypatch.setattr(shortest_frontier, "_REFRESH_M", 0.0)
-    monkeypatch.setattr(shortest_frontier, "_REFRESH_RAD", 0.0)
+    monkeypatch.setattr(pose_graph, "MOVED_M", 0.0)
+    monkeypatch.setattr(pose_graph, "MOVED_RAD", 0.0)
     strategy.refresh()
     rebuilt = strategy.rebuilt_total()
     np.testing.assert_allclose(strategy.total, rebuilt, rtol=0.0, atol=1e-9)

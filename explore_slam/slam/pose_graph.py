@@ -41,6 +41,20 @@ ISAM2_RELINEARIZE_THRESHOLD = 0.01
 ISAM2_MAX_EXTRA_UPDATES = 10
 #: Stop the extra ISAM2 updates once no pose moves more than this (metres / radians).
 ISAM2_CONVERGED_STEP = 1e-6
+#: A pose counts as moved by an optimisation past this, metres / radians (a hundredth of a
+#: cell: invisible in any rendering); maps built at the old pose are then brought up to it.
+MOVED_M = 1e-3
+MOVED_RAD = 1e-4
+
+
+def moved_rows(estimates: np.ndarray, placed: np.ndarray) -> np.ndarray:
+    """Indices of the rows of ``estimates`` (``(n, 3)`` x, y, theta, e.g. from
+    :meth:`PoseGraph.pose_array`) that differ from ``placed`` (the same shape: the poses maps
+    were built or last moved at) by more than :data:`MOVED_M` in x or y or :data:`MOVED_RAD`
+    in heading (wrapped)."""
+    d = np.asarray(estimates, dtype=float) - np.asarray(placed, dtype=float)
+    d[:, 2] = np.abs(np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2])))
+    return np.flatnonzero((np.abs(d[:, :2]).max(axis=1) > MOVED_M) | (d[:, 2] > MOVED_RAD))
 
 
 def floor_covariance(cov: np.ndarray | None, sigmas: np.ndarray) -> np.ndarray:

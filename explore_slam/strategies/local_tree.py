@@ -52,7 +52,7 @@ from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
 from explore_slam.slam.frontend import FrontEnd
 from explore_slam.slam.icp import ReferenceScan, prepare
-from explore_slam.slam.pose_graph import PoseGraph
+from explore_slam.slam.pose_graph import PoseGraph, moved_rows
 from explore_slam.slam.scan_match import match_scan, window_from_covariance
 from explore_slam.strategies.base import (
     DONE,
@@ -84,10 +84,6 @@ _SAME_PLACE_M = 0.5
 #: that sibling's predicted view: within this fraction of the sensor range of its goal.
 _SEEN_FRACTION = 0.8
 _SEEN_RANGE = 0.8
-#: The map DB is refreshed for nodes the pose graph moved by more than this, metres / radians
-#: (a hundredth of a cell: invisible in any rendering).
-_REFRESH_M = 1e-3
-_REFRESH_RAD = 1e-4
 #: Retirement reasons of children no path led to (from the parent, or later).
 _UNREACHABLE = ("unreachable from its parent", "unreachable", "no route to its parent")
 
@@ -776,18 +772,15 @@ class LocalTreeStrategy(Strategy):
     def _refresh(self) -> None:
         """Bring the map DB's node poses up to the pose graph's, for the nodes that moved.
 
-        One array from GTSAM, compared with what the map DB holds: only nodes that moved by
-        more than ``_REFRESH_M`` / ``_REFRESH_RAD`` are rewritten (a loop moves the nodes
-        near it; the rest of a large map stays put), so the work follows the correction,
-        not the size of the map.
+        One array from GTSAM, compared with what the map DB holds: only nodes that moved
+        (:func:`~explore_slam.slam.pose_graph.moved_rows`) are rewritten (a loop moves the
+        nodes near it; the rest of a large map stays put), so the work follows the
+        correction, not the size of the map.
         """
         if not self._placed_nodes:
             return
         est = self.graph.pose_array()[np.asarray(self._placed_keys)]
-        d = est - self._placed
-        d[:, 2] = np.abs(np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2])))
-        big = (np.abs(d[:, :2]).max(axis=1) > _REFRESH_M) | (d[:, 2] > _REFRESH_RAD)
-        moved = np.flatnonzero(big)
+        moved = moved_rows(est, self._placed)
         if moved.size == 0:
             return
         self.atlas.refresh({self._placed_nodes[i]: gtsam.Pose2(*map(float, est[i])) for i in moved})

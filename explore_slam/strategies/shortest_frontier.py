@@ -64,6 +64,7 @@ import gtsam
 import numba
 import numpy as np
 
+from explore_slam.completion import known_space_mask
 from explore_slam.config import RunConfig
 from explore_slam.frontier import frontier_cells
 from explore_slam.grid import FREE, UNKNOWN, GridFrame, OccupancyGrid, accumulate_scan
@@ -79,7 +80,7 @@ from explore_slam.navigation import (
 from explore_slam.sim.lidar import Scan
 from explore_slam.slam.frontend import FrontEnd
 from explore_slam.slam.icp import ReferenceScan, prepare
-from explore_slam.slam.pose_graph import PoseGraph
+from explore_slam.slam.pose_graph import PoseGraph, moved_rows
 from explore_slam.strategies.base import (
     DONE,
     GOAL,
@@ -98,11 +99,6 @@ log = logging.getLogger(__name__)
 #: large steps keeps the number of re-allocations small).
 _GROW_MARGIN_M = 10.0
 
-#: A scan is moved in the global map when the pose graph moved its arrival by more than this,
-#: metres / radians (a hundredth of a cell: invisible in any rendering), as the dfs map DB.
-_REFRESH_M = 1e-3
-_REFRESH_RAD = 1e-4
-
 #: Slack on squared radii (cells^2), so that a distance of exactly the radius counts as within.
 _R2_EPS = 1e-9
 
@@ -111,7 +107,6 @@ __all__ = [
     "ShortestFrontierStrategy",
     "approach_cell",
     "group_representatives",
-    "known_space_mask",
 ]
 
 
@@ -198,25 +193,6 @@ def _leader_groups(
 
 
 # --------------------------------------------------------------------------- masks, goals
-
-
-def known_space_mask(
-    tristate: np.ndarray, traversable: np.ndarray, resolution: float, robot_radius_m: float
-) -> np.ndarray:
-    """The cells of ``traversable`` where the robot's disc cannot touch an unknown cell.
-
-    ``tristate`` int8 and ``traversable`` bool are ``(rows, cols)``; metres for the radius.
-    A robot driving a straight segment through traversable cells keeps its centre within
-    half a cell diagonal of some cell's centre, so a cell qualifies when every unknown
-    cell's square (and the outside of the grid) lies at least ``robot_radius_m +
-    resolution / sqrt(2)`` from its centre. Under exact odometry, such paths never touch a
-    wall the map has not seen.
-    """
-    need = (robot_radius_m + resolution / math.sqrt(2.0)) / resolution + 0.5
-    known = np.zeros((tristate.shape[0] + 2, tristate.shape[1] + 2), dtype=np.uint8)
-    known[1:-1, 1:-1] = tristate != UNKNOWN  # the zero border: outside is unknown
-    d = cv2.distanceTransform(known, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-    return np.ascontiguousarray(traversable & (d >= need))
 
 
 def approach_cell(
@@ -474,18 +450,15 @@ class ShortestFrontierStrategy(Strategy):
         self.map.logodds[r0:r1, c0:c1] = np.clip(self.total[r0:r1, c0:c1], g.l_min, g.l_max)
 
     def refresh(self) -> int:
-        """Move in the global map the scans of the arrivals the pose graph moved by more than
-        ``_REFRESH_M`` / ``_REFRESH_RAD`` since they were placed: each is taken away at its
-        old pose and added at its new one, so the work follows the correction, not the size
-        of the map. Returns how many scans moved."""
+        """Move in the global map the scans of the arrivals the pose graph moved
+        (:func:`~explore_slam.slam.pose_graph.moved_rows`) since they were placed: each is
+        taken away at its old pose and added at its new one, so the work follows the
+        correction, not the size of the map. Returns how many scans moved."""
         if self.graph is None or not len(self.placed):
             return 0
         n = len(self.placed)
         est = self.graph.pose_array()[:n]
-        d = est - self.placed
-        d[:, 2] = np.abs(np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2])))
-        big = (np.abs(d[:, :2]).max(axis=1) > _REFRESH_M) | (d[:, 2] > _REFRESH_RAD)
-        moved = np.flatnonzero(big)
+        moved = moved_rows(est, self.placed)
         reach = self.cfg.sensor.max_range_m + 1.0
         for i in moved:
             new = gtsam.Pose2(*map(float, est[i]))
