@@ -105,14 +105,7 @@ _PAPER_KEYS = (
     "decision_time_s.mean",
 )
 #: Rows of the report's per-start tables: those of the paper's Tables 2 and 3.
-REPORT_KEYS = (
-    "n_measurements",
-    "travel_distance_cells",
-    "n_nodes",
-    "decision_time_s.min",
-    "decision_time_s.max",
-    "decision_time_s.mean",
-)
+REPORT_KEYS = _PAPER_KEYS
 #: Our cells' formats (times in ms): one decimal more than the paper's integers, so a mean
 #: over seeds is not rounded away.
 _CELL_FMT = {"n_measurements": "{:.1f}", "travel_distance_cells": "{:.0f}", "n_nodes": "{:.1f}"}
