@@ -205,6 +205,7 @@ class Strategy(ABC):
         """Targets given up, counted by reason."""
         self.events: list[str] = []
         """What this arrival dropped or gave up, and why (drained by observers per step)."""
+        self._last_check: tuple[tuple[int, int], FrontierCheck] | None = None
 
     def count_drop(self, reason: str, n: int = 1) -> None:
         """Count ``n`` frontier segments dropped for ``reason`` (result.json, Rerun events)."""
@@ -244,13 +245,21 @@ class Strategy(ABC):
 
     def remaining_frontier(self) -> FrontierCheck:
         """The completion check (:mod:`explore_slam.completion`) on the whole estimated map,
-        from the robot's estimate; places scanned from and :attr:`tried_xy` are used up."""
+        from the robot's estimate; places scanned from and :attr:`tried_xy` are used up.
+
+        The map and the estimates change only at an arrival, so a check asked for again with
+        no arrival and no place tried since (the explorer's, after the strategy's own that
+        ended the run) is the same check: it is not made twice."""
+        estimates = self.arrival_estimates()
+        key = (len(estimates), len(self.tried_xy))
+        if self._last_check is not None and self._last_check[0] == key:
+            return self._last_check[1]
         frame, frame_pose = self.check_frame()
         tri = self.final_map(frame, frame_pose).tristate()
         inv = frame_pose.inverse()
         here = inv.compose(self.estimate())
         robot_rc = frame.xy_to_cell(np.array([[here.x(), here.y()]]))[0]
-        used = [(p.x(), p.y()) for p in self.arrival_estimates()] + self.tried_xy
+        used = [(p.x(), p.y()) for p in estimates] + self.tried_xy
         used_xy = np.array([inv.transformFrom(gtsam.Point2(*p)) for p in used]).reshape(-1, 2)
         comp = check_completion(
             tri,
@@ -262,7 +271,9 @@ class Strategy(ABC):
             used_rc=frame.xy_to_cell(used_xy),
             rescan_radius_m=self.cfg.explorer.rescan_radius_m,
         )
-        return FrontierCheck(comp, frame, frame_pose, tri, (int(robot_rc[0]), int(robot_rc[1])))
+        check = FrontierCheck(comp, frame, frame_pose, tri, (int(robot_rc[0]), int(robot_rc[1])))
+        self._last_check = (key, check)
+        return check
 
     def onward(self, here: gtsam.Pose2) -> Onward | None:
         """Where to go on when the strategy's own rules say it is done: the nearest group the
