@@ -257,3 +257,37 @@ def test_loop_outcomes_give_residual_and_huber_weight() -> None:
     assert bad.residual_sigma == pytest.approx(abs(err) / cfg.loop_sigma_xy_m, rel=0.05)
     assert bad.residual_sigma > 3.0
     assert bad.huber_weight == pytest.approx(cfg.huber_k / bad.residual_sigma)
+
+
+def test_keys_read_one_by_one_after_an_update_are_the_whole_estimate() -> None:
+    """After an ISAM2 update the estimate is read per key when asked: every read, the array
+    and the error agree with ISAM2's whole estimate, and a key added since the update reads
+    as its dead-reckoning guess, alone and in the array."""
+    truth = square_path(laps=2)  # 33 poses
+    rng = np.random.default_rng(11)
+    legs = noisy_legs(truth, rng, sxy=0.05, sth=0.03)
+    loops = [(j - 16, j, truth[j - 16].between(truth[j])) for j in range(16, 33, 4)]
+    g = build(_cfg(), legs[:-1], loops[:-1])
+    assert g._isam is not None
+    whole = g._isam.calculateEstimate()
+    for k in (31, 0, 17, 31):  # the newest, the oldest, one in between, one read twice
+        assert g.pose(k).equals(whole.atPose2(k), 0.0)
+    g.add_odometry(31, 32, legs[-1], STEP_M)  # added, not yet optimised
+    guess = whole.atPose2(31).compose(legs[-1])
+    assert g.pose(32).equals(guess, 1e-12)
+    arr = g.pose_array()
+    assert arr.shape == (33, 3)
+    for k in range(32):
+        p = whole.atPose2(k)
+        np.testing.assert_array_equal(arr[k], [p.x(), p.y(), p.theta()])
+    np.testing.assert_allclose(arr[32], [guess.x(), guess.y(), guess.theta()], atol=1e-12)
+    g.add_loop(*loops[-1][:2], loops[-1][2], None)
+    g.optimize()
+    whole = g._isam.calculateEstimate()
+    for k in range(33):
+        assert g.pose(k).equals(whole.atPose2(k), 0.0)
+    poses = g.poses()  # the whole estimate, made once
+    assert list(poses) == list(range(33))
+    for k, p in poses.items():
+        assert p.equals(whole.atPose2(k), 0.0)
+    assert g.error() == pytest.approx(float(g._graph.error(whole)), rel=1e-12)

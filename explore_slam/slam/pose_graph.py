@@ -115,7 +115,12 @@ class PoseGraph:
         self.config = config
         self._graph = gtsam.NonlinearFactorGraph()
         self._initial = gtsam.Values()  # first guess of every key, never changed
-        self._estimate = gtsam.Values()  # best estimate of every key
+        self._estimate = gtsam.Values()  # best estimate of every key, unless _stale
+        self._stale = False
+        """ISAM2 has been updated since :attr:`_estimate` was made: a key is then read from
+        ISAM2 alone when asked (:meth:`pose`), and the whole estimate only when all of it is
+        (:meth:`_current`), so an update costs what it changes, not the size of the graph."""
+        self._fresh: dict[int, gtsam.Pose2] = {}  # keys read from ISAM2 while _stale
         self._new_factors = gtsam.NonlinearFactorGraph()  # since the last optimize()
         self._new_values = gtsam.Values()
         self._keys: set[int] = set()
@@ -258,9 +263,10 @@ class PoseGraph:
                     if _max_step(prev, cur) < ISAM2_CONVERGED_STEP:
                         break
                     prev = cur
-            self._estimate = self._isam.calculateEstimate()
+            self._stale = True
+            self._fresh = {}
         else:
-            initial = gtsam.Values(self._estimate)
+            initial = gtsam.Values(self._current())
             params = gtsam.LevenbergMarquardtParams()
             self._estimate = gtsam.LevenbergMarquardtOptimizer(
                 self._graph, initial, params
@@ -275,20 +281,42 @@ class PoseGraph:
     # ------------------------------------------------------------------ queries
     def pose(self, key: int) -> gtsam.Pose2:
         """Best estimate of ``key`` in the map frame (the initial guess if added since the last
-        :meth:`optimize`). Raises ``KeyError`` if unknown."""
+        :meth:`optimize`). Raises ``KeyError`` if unknown. After an ISAM2 update only the keys
+        asked for are computed."""
         if key not in self._keys:
             raise KeyError(f"unknown pose key {key}")
+        if self._stale:
+            if self._new_values.exists(key):
+                return self._new_values.atPose2(key)
+            p = self._fresh.get(key)
+            if p is None:
+                assert self._isam is not None
+                p = self._fresh[key] = self._isam.calculateEstimatePose2(key)
+            return p
         return self._estimate.atPose2(key)
+
+    def _current(self) -> gtsam.Values:
+        """The estimate of every key (ISAM2's, made now if it is out of date, with the keys
+        added since the last :meth:`optimize` at their initial guesses)."""
+        if self._stale:
+            assert self._isam is not None
+            est = self._isam.calculateEstimate()
+            est.insert(self._new_values)
+            self._estimate = est
+            self._stale = False
+            self._fresh = {}
+        return self._estimate
 
     def pose_array(self) -> np.ndarray:
         """(n, 3) ``[x, y, theta]`` of every key's estimate, row ``k`` for key ``k`` (keys are
         0 .. n-1 as the strategies number arrivals); one call into GTSAM, no Python loop."""
-        arr = np.asarray(gtsam.utilities.extractPose2(self._estimate), dtype=float)
+        arr = np.asarray(gtsam.utilities.extractPose2(self._current()), dtype=float)
         return arr.reshape(-1, 3)
 
     def poses(self) -> dict[int, gtsam.Pose2]:
         """Every key's estimate, in key order."""
-        return {k: self._estimate.atPose2(k) for k in sorted(self._keys)}
+        est = self._current()
+        return {k: est.atPose2(k) for k in sorted(self._keys)}
 
     def initial_pose(self, key: int) -> gtsam.Pose2:
         """The first guess of ``key`` (odometry dead reckoning at the time it was added)."""
@@ -360,7 +388,7 @@ class PoseGraph:
         self.optimize()
         out = []
         for (i, j), (factor, base, huber) in zip(self._loops, self._loop_factors, strict=True):
-            err = np.asarray(factor.unwhitenedError(self._estimate), dtype=float)
+            err = np.asarray(factor.unwhitenedError(self._current()), dtype=float)
             r = float(np.linalg.norm(base.whiten(err)))
             w = float(huber.weight(r))
             out.append(LoopOutcome(i, j, factor.measured(), r, w))
@@ -379,7 +407,7 @@ class PoseGraph:
     def error(self) -> float:
         """Total (robust) factor-graph error at the current estimate (0.5 * sum of squared
         whitened residuals)."""
-        return float(self._graph.error(self._estimate))
+        return float(self._graph.error(self._current()))
 
     # ---------------------------------------------------------------- internals
     def _add_factor(self, factor: gtsam.NonlinearFactor) -> None:
@@ -390,7 +418,8 @@ class PoseGraph:
     def _insert(self, key: int, pose: gtsam.Pose2) -> None:
         self._keys.add(key)
         self._initial.insert(key, pose)
-        self._estimate.insert(key, pose)
+        if not self._stale:
+            self._estimate.insert(key, pose)
         self._new_values.insert(key, pose)
         self._dirty = True
 
@@ -400,7 +429,7 @@ class PoseGraph:
 
     def _batch_marginals(self) -> gtsam.Marginals:
         if self._marginals is None:
-            self._marginals = gtsam.Marginals(self._graph, self._estimate)
+            self._marginals = gtsam.Marginals(self._graph, self._current())
         return self._marginals
 
 
