@@ -200,6 +200,12 @@ class SlamConfig(_Section):
     icp: bool = True
     """Refine every scan match, and register each arrival with its nearby nodes, by
     point-to-line ICP between the raw scans (``slam/icp.py``)."""
+    icp_first: bool = True
+    """A scan match whose prior is narrower than ICP's basin is made by ICP alone, from the
+    pose graph's prediction: when ``match_window_sigmas`` standard deviations of the
+    prediction move no endpoint of the scan (at its median range) by more than
+    ``icp_max_distance_m``. The correlative search is for the priors wider than that (with
+    ``icp``; false: every match is a correlative search, then ICP)."""
     neighbour_matches: int = Field(3, ge=0)
     """At each arrival, register the scan by ICP with up to this many of the nearest visited
     nodes (besides those already matched) within ``neighbour_range_m``; 0 turns it off."""

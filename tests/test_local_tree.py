@@ -581,3 +581,71 @@ def test_neighbours_are_registered_by_the_shared_front_end(monkeypatch: pytest.M
         for k in refs:
             assert np.hypot(*(est[k, :2] - est[key, :2])) <= s.neighbour_range_m + 1e-9
     assert sum(len(r) for _, r, _, _ in calls) > 0
+
+
+def test_icp_basin_known_answers() -> None:
+    # slam.icp_first: k sigmas of the prior (k = match_window_sigmas = 3), in x/y along the
+    # widest direction plus in heading at the scan's range, within icp_max_distance_m (0.3).
+    cfg = {"world": "tiny", "grid": {"resolution_m": 0.05}}
+    strat = LocalTreeStrategy(parse_config(cfg))
+    inside = np.diag([0.05**2, 0.02**2, 0.01**2])  # 3 * (0.05 + 4 * 0.01) = 0.27 m
+    assert strat._within_icp_basin(inside, 4.0)
+    assert not strat._within_icp_basin(inside, 6.0)  # 3 * (0.05 + 0.06) = 0.33 m
+    wide_y = np.diag([0.02**2, 0.09**2, 0.0])  # the widest direction counts: 0.27, then 0.33
+    assert strat._within_icp_basin(wide_y, 5.0)
+    assert not strat._within_icp_basin(np.diag([0.02**2, 0.11**2, 0.0]), 5.0)
+    rot = np.array([[0.5, 0.0], [0.0, 1.0]]) @ np.array([[0.0, -1.0], [1.0, 0.0]])
+    skew = np.eye(3) * 1e-8
+    skew[:2, :2] = rot @ np.diag([0.11**2, 0.01**2]) @ rot.T / 0.25  # still 0.11 m at most
+    assert not strat._within_icp_basin(skew, 1.0)
+    assert not strat._within_icp_basin(np.full((3, 3), np.nan), 1.0)
+    for off in ({"icp_first": False}, {"icp": False}):
+        plain = LocalTreeStrategy(parse_config({**cfg, "slam": off}))
+        assert not plain._within_icp_basin(inside, 4.0)
+
+
+def test_icp_first_matches_are_as_true_as_the_correlative_search(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Each match whose prior is narrower than ICP's basin is made both ways on the same graph
+    # and scan: by ICP alone from the prediction (slam.icp_first) and by the correlative
+    # search polished by ICP. Against the true relative pose of the two arrivals, the matches
+    # ICP alone lets through are as close as the correlative search's: no alias, no slide.
+    match = LocalTreeStrategy._match
+    made: list[tuple[int, int, bool, object, object]] = []
+
+    def both(self, node, key, scan):  # type: ignore[no-untyped-def]
+        first = match(self, node, key, scan)
+        self.cfg.slam.icp_first = False
+        try:
+            wide = match(self, node, key, scan)
+        finally:
+            self.cfg.slam.icp_first = True
+        if first is not None and wide is not None:
+            made.append((self.node_key[node], key, math.isnan(first.score), first, wide))
+        return first
+
+    monkeypatch.setattr(LocalTreeStrategy, "_match", both)
+    sims = []
+    cfg = parse_config(
+        {"planner": "dfs", "world": "corridor", "start": 3, "noise": "default", "seed": 1}
+    )
+    res = run(cfg, on_setup=lambda sim, seen: sims.append(sim))
+    assert res.result["status"] == "complete"
+    truth = [a.true_pose for a in sims[0].arrivals]
+    errors: dict[str, list[tuple[float, float]]] = {"icp": [], "correlative": []}
+    for i, key, in_basin, first, wide in made:
+        if not in_basin:
+            assert not math.isnan(first.score)  # type: ignore[attr-defined]
+            continue
+        true = truth[i].between(truth[key])
+        for name, m in (("icp", first), ("correlative", wide)):
+            if m.ok:  # type: ignore[attr-defined]
+                d = true.between(m.pose)  # type: ignore[attr-defined]
+                errors[name].append((math.hypot(d.x(), d.y()), abs(d.theta())))
+    icp, wide = np.array(errors["icp"]), np.array(errors["correlative"])
+    assert len(icp) >= 10 and len(wide) >= 5
+    assert len(icp) >= len(wide)  # the correlative search's score refuses more
+    assert np.percentile(icp[:, 0], 95) <= max(0.05, 1.5 * np.percentile(wide[:, 0], 95))
+    assert np.percentile(icp[:, 1], 95) <= max(0.01, 1.5 * np.percentile(wide[:, 1], 95))
+    assert icp[:, 0].max() <= 0.25 and icp[:, 1].max() <= 0.03

@@ -119,6 +119,8 @@ class LoopMeasurement:
     covariance: np.ndarray
     """(3, 3) in GTSAM's convention (x, y in the robot's frame, then heading)."""
     score: float
+    """The correlative match's score; NaN for a match made by ICP alone
+    (``slam.icp_first``)."""
     ok: bool
     floor: np.ndarray | None = None
     """Floor sigmas (x, y, heading) of the factor; None for the pose graph's loop floors."""
@@ -640,13 +642,29 @@ class LocalTreeStrategy(Strategy):
 
     @timed(SLAM)
     def _match(self, node: int, key: int, scan: Scan) -> LoopMeasurement | None:
-        """Match the arrival scan against ``node``'s map: where is the robot in its frame?"""
+        """Match the arrival scan against ``node``'s map: where is the robot in its frame?
+
+        A correlative search of the node's own grid over the prior's window, polished by ICP
+        against the node's scan; or, when the prior is narrower than ICP's basin
+        (``slam.icp_first``), ICP alone from the pose graph's prediction. Either passes the
+        chi-square gate (:meth:`FrontEnd.verify`) or adds nothing."""
         # Endpoints pushed like the mapped hits, so they meet the map's wall cells squarely.
         r = scan.ranges[scan.hits] + self.cfg.grid.hit_extension_m
         a = scan.angles[scan.hits]
         pts = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
         if len(pts) < 10:
             return None
+        i = self.node_key[node]
+        cov = self.graph.between_covariance(i, key)
+        if self._within_icp_basin(cov, float(np.median(r))):
+            # The prediction is as good a start as a correlative search would give ICP.
+            icp = self._icp(node, scan, self.graph.between(i, key))
+            if icp is None:
+                return LoopMeasurement(gtsam.Pose2(), cov, math.nan, False)
+            measured, ok = self.frontend.verify(
+                self.graph, i, key, cov, icp[0], icp[1], scan.points()
+            )
+            return LoopMeasurement(measured, icp[1], math.nan, ok, icp[2])
         # The map is rendered in the estimate frame, whose cell lattice the node grids share,
         # so the reference is not resampled by the node's heading; the measurement is then
         # expressed relative to the node.
@@ -655,7 +673,6 @@ class LocalTreeStrategy(Strategy):
         # The node's own grid only: a merged map carries the residual errors of every merge,
         # and matching against it would fold them into the loop measurement.
         grid = self.atlas.render([(node, ref)], gtsam.Pose2(), frame)
-        cov = self.graph.between_covariance(self.node_key[node], key)
         wxy, wth = window_from_covariance(cov, self.cfg.slam)
         found = match_scan(
             pts, self._match_map(node, grid), self.graph.pose(key), wxy, wth, self.cfg.slam
@@ -672,11 +689,22 @@ class LocalTreeStrategy(Strategy):
             if refined is not None and ok:
                 measured, m_cov, floor = refined
         if ok:  # the chi-square gate (FrontEnd.verify: where wrong matches are injected)
-            i = self.node_key[node]
             measured, ok = self.frontend.verify(
                 self.graph, i, key, cov, measured, m_cov, scan.points()
             )
         return LoopMeasurement(measured, m_cov, found.score, ok, floor)
+
+    def _within_icp_basin(self, cov: np.ndarray, range_m: float) -> bool:
+        """Whether a match with the prior ``cov`` (3, 3, GTSAM's convention) needs no
+        correlative search (``slam.icp_first``): ``match_window_sigmas`` standard deviations
+        of it, in x/y (the widest direction) plus in heading at ``range_m`` (metres), are
+        within ICP's first pairing distance, ``icp_max_distance_m``."""
+        s = self.cfg.slam
+        if not (s.icp and s.icp_first) or not np.all(np.isfinite(cov)):
+            return False
+        xy_var = float(np.max(np.linalg.eigvalsh(0.5 * (cov[:2, :2] + cov[:2, :2].T))))
+        spread = math.sqrt(max(xy_var, 0.0)) + range_m * math.sqrt(max(float(cov[2, 2]), 0.0))
+        return s.match_window_sigmas * spread <= s.icp_max_distance_m
 
     def _match_map(self, node: int, grid: OccupancyGrid) -> MatchMap:
         """``grid`` (``node``'s own grid rendered for a match) prepared for the correlative

@@ -914,7 +914,12 @@ class RerunObserver(Observer):
             xy = self._world_xy(np.array([s.node_position(n) for n in seq], dtype=float))
             strips.append(xy.astype(np.float32))
             labels.append(lc.text)
-            text = f"loop {lc.text} closed ({lc.kind}, scan-match score {lc.score:.2f})"
+            how = (
+                "ICP from the prediction"
+                if math.isnan(lc.score)
+                else f"scan-match score {lc.score:.2f}"
+            )
+            text = f"loop {lc.text} closed ({lc.kind}, {how})"
             self._cols.add("world/loops", rr.TextLog, text=[text], level=["INFO"])
             self._event(text)
         self._cols.add("world/loops", rr.LineStrips2D, strips=strips, labels=labels)
