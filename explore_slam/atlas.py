@@ -228,15 +228,22 @@ class Atlas:
                 ]
             )
             m = k_to_pix @ t_f_k.inverse().matrix() @ dst_to_f
+            # Only the window's cells the grid covers are resampled: its corners (cell
+            # edges) mapped into the window, a cell of margin for the rounding.
+            c0, r0, c1, r1 = _footprint(m, g.logodds.shape, rows, cols)
+            if c0 >= c1 or r0 >= r1:
+                continue
+            sub = m[:2].copy()
+            sub[:, 2] += m[:2, 0] * c0 + m[:2, 1] * r0
             warped = cv2.warpAffine(
                 g.logodds,
-                m[:2],
-                (cols, rows),
+                sub,
+                (c1 - c0, r1 - r0),
                 flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                 borderMode=cv2.BORDER_CONSTANT,
                 borderValue=0.0,
             )
-            acc += warped
+            acc[r0:r1, c0:c1] += warped
         np.clip(acc, self.config.l_min, self.config.l_max, out=acc)
         return OccupancyGrid(acc, window, self.config)
 
@@ -250,3 +257,23 @@ class Atlas:
         half_diag = math.hypot(xmax - xmin, ymax - ymin) / 2
         placed = self.members_near(map_ids, gtsam.Pose2(center[0], center[1], 0.0), half_diag)
         return self.render(placed, frame_pose, window)
+
+
+def _footprint(
+    m: np.ndarray, shape: tuple[int, ...], rows: int, cols: int
+) -> tuple[int, int, int, int]:
+    """``(c0, r0, c1, r1)``: the window's pixels (columns ``c0:c1``, rows ``r0:r1``) that a
+    grid of ``shape`` (rows, cols) may cover, where ``m`` (3, 3) maps a window pixel to a
+    grid pixel; the grid's outer cell edges mapped back, a pixel of margin for rounding,
+    clipped to the window ``rows`` x ``cols`` (empty when the grid lies outside it)."""
+    (a, b, c), (d, e, f) = m[0].tolist(), m[1].tolist()
+    det = a * e - b * d
+    h, w = shape[0], shape[1]
+    xs, ys = [], []
+    for u in (-0.5, w - 0.5):
+        for v in (-0.5, h - 0.5):
+            xs.append((e * (u - c) - b * (v - f)) / det)
+            ys.append((a * (v - f) - d * (u - c)) / det)
+    c0, r0 = max(math.floor(min(xs)) - 1, 0), max(math.floor(min(ys)) - 1, 0)
+    c1, r1 = min(math.ceil(max(xs)) + 2, cols), min(math.ceil(max(ys)) + 2, rows)
+    return c0, r0, c1, r1
