@@ -382,3 +382,50 @@ def test_refresh_of_a_few_nodes_touches_only_those() -> None:
         if k != 3:
             assert_pose(atlas.estimate(k), before[k][0], tol=0.0)
             assert_pose(atlas.pose_in_map(k), before[k][1], tol=0.0)
+
+
+def _render_whole_window(
+    atlas: Atlas, placed: list[tuple[int, gtsam.Pose2]], frame_pose: gtsam.Pose2, window: GridFrame
+) -> np.ndarray:
+    """The merge by definition: every grid resampled over the whole window, then summed."""
+    import cv2
+
+    acc = np.zeros(window.shape, dtype=np.float32)
+    res = window.resolution
+    dst_to_f = np.array(
+        [[res, 0, window.origin[0] + 0.5 * res], [0, res, window.origin[1] + 0.5 * res], [0, 0, 1]]
+    )
+    for k, pose in placed:
+        g = atlas.grids[k]
+        t = frame_pose.inverse().compose(pose).compose(atlas.grid_poses[k])
+        r = g.frame.resolution
+        to_pix = np.array(
+            [[1 / r, 0, -g.frame.origin[0] / r - 0.5], [0, 1 / r, -g.frame.origin[1] / r - 0.5]]
+        )
+        m = np.vstack([to_pix, [0, 0, 1]]) @ t.inverse().matrix() @ dst_to_f
+        flags = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
+        acc += cv2.warpAffine(g.logodds, m[:2], window.shape[::-1], flags=flags)
+    return np.clip(acc, CFG.l_min, CFG.l_max)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_render_resamples_each_grid_where_it_lands_as_over_the_whole_window(seed: int) -> None:
+    # Each grid is resampled only over the window cells it covers: the same cells, bit for
+    # bit, as resampling it over the whole window, for any poses, corrections and windows
+    # (grids partly or wholly outside the window included).
+    rng = np.random.default_rng(seed)
+    atlas = Atlas(CFG)
+    placed = []
+    for k in range(4):
+        est = gtsam.Pose2(*rng.uniform(-6, 6, 2), rng.uniform(-math.pi, math.pi))
+        half, res = rng.uniform(1.0, 4.0), float(rng.choice([0.05, 0.1]))
+        grid = OccupancyGrid.empty(GridFrame.around((est.x(), est.y()), half, res), CFG)
+        grid.logodds[:] = rng.normal(0.0, 2.0, grid.shape).astype(np.float32)
+        atlas.add_node(k, grid, est, est.inverse())
+        fix = gtsam.Pose2(*rng.normal(0.0, 0.05, 2), rng.normal(0.0, 0.02))
+        placed.append((k, est.compose(fix) if k % 2 else est))
+    frame_pose = gtsam.Pose2(*rng.uniform(-2, 2, 2), rng.uniform(-math.pi, math.pi))
+    window = GridFrame.around(tuple(rng.uniform(-4, 4, 2)), rng.uniform(1.0, 10.0), 0.1)
+    got = atlas.render(placed, frame_pose, window).logodds
+    np.testing.assert_array_equal(got, _render_whole_window(atlas, placed, frame_pose, window))
