@@ -157,3 +157,31 @@ def test_registration_refused_by_the_gate_adds_nothing() -> None:
     g.add_odometry(0, 1, odometry, 0.5, sure, floor_sigmas=np.array([1e-3, 1e-3, 1e-3]))
     assert fe.register_with(g, 1, scans[1].points(), [(0, prepare(scans[0].points()))]) == 0
     assert g.n_loops == 0
+
+
+def test_prediction_covariance_is_asked_only_for_registrations_that_pass_icp(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The joint marginal behind a registration's gate costs more as the graph grows: it is
+    # computed for the registrations ICP accepts, not for those it refuses.
+    rng = np.random.default_rng(8)
+    world = room_world()
+    truth = [gtsam.Pose2(3.0, 5.0, 0.1), gtsam.Pose2(3.5, 5.0, 0.1)]
+    scans = [_scan(world, p, rng) for p in truth]
+    fe = _frontend()
+    g = PoseGraph(SlamConfig())
+    g.add_prior(0, gtsam.Pose2())
+    g.add_odometry(0, 1, truth[0].between(truth[1]), 0.5)
+    asked: list[tuple[int, int]] = []
+    joint = PoseGraph.between_covariance
+
+    def counted(self, i, j):  # type: ignore[no-untyped-def]
+        asked.append((i, j))
+        return joint(self, i, j)
+
+    monkeypatch.setattr(PoseGraph, "between_covariance", counted)
+    far = prepare(scans[0].points()[:5])  # too few points for ICP
+    assert fe.register_with(g, 1, scans[1].points(), [(0, far)]) == 0
+    assert asked == []
+    assert fe.register_with(g, 1, scans[1].points(), [(0, prepare(scans[0].points()))]) == 1
+    assert asked == [(0, 1)]

@@ -249,17 +249,17 @@ class FrontEnd:
         the scans of earlier arrivals, ``(their key, their prepared scan)``, each from the
         graph's prediction; each registration that passes ICP's checks and
         :meth:`verify` adds a robust factor (floored by :attr:`icp_floor`). The graph is
-        optimised first, so predictions include every factor so far, but not after. Returns
-        how many factors were added."""
-        if not references:
-            return 0
-        graph.optimize()
+        optimised before each registration, so its prediction includes every factor so far
+        (those of the registrations before it too). Returns how many factors were added."""
         added = 0
         for k, ref in references:
-            prior = graph.between_covariance(k, key)
+            graph.optimize()  # every factor so far, this loop's included
             found = self.register(points, ref, graph.between(k, key))
             if found is None:
                 continue
+            # The prediction's covariance (a joint marginal: its cost grows with the graph)
+            # only for a registration that passed ICP's checks.
+            prior = graph.between_covariance(k, key)
             pose, ok = self.verify(graph, k, key, prior, found[0], found[1], points)
             if not ok:
                 continue
