@@ -130,6 +130,11 @@ STEPS_PER_SCALE = 400
 TRAVEL_M_PER_SCALE = 5000.0
 #: A worker reports its progress every this many decision steps.
 _PROGRESS_EVERY = 5
+#: A case is run again until its runs add up to this many seconds (the default of
+#: ``bench --case-s``), so that a small world's median rests on more than one short run.
+MIN_CASE_S = 20.0
+#: At most this many runs of one case.
+MAX_CASE_RUNS = 9
 
 
 @dataclass(frozen=True)
@@ -141,6 +146,9 @@ class ScalingCase:
     seed: int = 0
     overrides: tuple[str, ...] = ()
     """``--set`` items applied after the scaled budgets."""
+    min_time_s: float = 0.0
+    """The case is run again (the same seed: the same steps) until its runs add up to this
+    many seconds, at most :data:`MAX_CASE_RUNS` times; 0: once."""
 
 
 class _QueueObserver:
@@ -184,22 +192,43 @@ def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
 
     Keys: ``scale``, ``planner``, ``seed``, ``world``, ``status``, ``reason``, ``n_steps``,
     ``n_nodes``, ``coverage``, ``cells`` (world rows x cols), ``decision_time_s``
-    (min/max/mean/median/p95), ``quarter_ratio``, ``wall_time_s``, ``peak_rss_mb`` (the worker
-    process's peak resident memory after the run; ``peak_rss_before_run_mb`` before it),
-    ``decision_times_s``.
+    (min/max/mean/median/p95) and its parts ``slam_time_s``, ``map_time_s``,
+    ``planning_time_s``, ``quarter_ratio``, ``wall_time_s`` (of the first run),
+    ``case_runs``, ``peak_rss_mb`` (the worker process's peak resident memory after the runs;
+    ``peak_rss_before_run_mb`` before them), ``decision_times_s``.
+
+    With ``case.min_time_s`` the case runs again until its runs add up to that long (at most
+    :data:`MAX_CASE_RUNS`): a run repeats its steps exactly (one seed), so each step's time
+    is its median over the runs, and a short run's figures rest on more than one pass
+    through a shared machine's load.
     """
     from explore_slam.experiment import run
-    from explore_slam.metrics import quarter_ratio
+    from explore_slam.metrics import quarter_ratio, time_stats
+    from explore_slam.strategies.base import PARTS
     from explore_slam.worldgen import campus
 
     warm_up()
     cfg = scaling_config(case)
     world = campus(case.scale, 0)
-    observers = [_QueueObserver(case, queue)] if queue is not None else []
     rss_before = _peak_rss_mb()
     t0 = time.perf_counter()
-    res = run(cfg, observers=observers, world=world).result  # type: ignore[arg-type]
-    times = [float(t) for t in res["decision_times_s"]]
+    observers = [_QueueObserver(case, queue)] if queue is not None else []
+    first = run(cfg, observers=observers, world=world)  # type: ignore[arg-type]
+    wall = time.perf_counter() - t0
+    res = first.result
+    per_run = [_step_times(first.outcome)]
+    spent = wall
+    while spent < case.min_time_s and len(per_run) < MAX_CASE_RUNS:
+        t1 = time.perf_counter()
+        again = run(cfg, world=world)
+        spent += time.perf_counter() - t1
+        if again.result["n_steps"] != res["n_steps"]:  # not the same steps: not comparable
+            log.warning("campus x%d %s: a rerun took other steps", case.scale, case.planner)
+            break
+        per_run.append(_step_times(again.outcome))
+    # (runs, steps) per part: the median over the runs, step by step.
+    medians = {k: np.median([r[k] for r in per_run], axis=0) for k in per_run[0]}
+    times = [float(t) for t in medians["decision"]]
     return {
         "scale": case.scale,
         "planner": case.planner,
@@ -211,13 +240,24 @@ def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
         "n_steps": res["n_steps"],
         "n_nodes": res["n_nodes"],
         "coverage": res["coverage"],
-        "decision_time_s": res["decision_time_s"],
-        **{f"{p}_time_s": res[f"{p}_time_s"] for p in ("slam", "map", "planning")},
+        "decision_time_s": time_stats(times),
+        **{f"{p}_time_s": time_stats([float(t) for t in medians[p]]) for p in PARTS},
         "quarter_ratio": quarter_ratio(times),
-        "wall_time_s": time.perf_counter() - t0,
+        "wall_time_s": wall,
+        "case_runs": len(per_run),
         "peak_rss_mb": _peak_rss_mb(),
         "peak_rss_before_run_mb": rss_before,
         "decision_times_s": times,
+    }
+
+
+def _step_times(outcome: Any) -> dict[str, list[float]]:
+    """A run's decision time per step, in total (``decision``) and per part (seconds)."""
+    from explore_slam.strategies.base import PARTS
+
+    return {
+        "decision": list(outcome.decision_times_s),
+        **{p: outcome.part_times_s(p) for p in PARTS},
     }
 
 
@@ -253,10 +293,12 @@ def scaling_benchmark(
     jobs: int = 2,
     overrides: Sequence[str] = (),
     on_progress: Callable[[str, Any], None] | None = None,
+    min_case_s: float = MIN_CASE_S,
 ) -> list[dict[str, Any]]:
     """Run every (size, planner) on ``campus:x<size>`` in ``jobs`` processes (largest first,
     so the longest run starts at once) and return the records of :func:`run_scaling_case`
-    with ``median_ratio`` (see :func:`add_median_ratios`).
+    with ``median_ratio`` (see :func:`add_median_ratios`). Each case runs again until its
+    runs add up to ``min_case_s`` seconds (at most :data:`MAX_CASE_RUNS` runs).
 
     ``on_progress(kind, payload)`` gets ``("step", (scale, planner, step, n_nodes))`` every
     few steps of a run and ``("done", record)`` when one ends; it is called in this process.
@@ -274,8 +316,10 @@ def scaling_benchmark(
         check_planner(p)
     if jobs < 1:
         raise ConfigError(f"--jobs must be at least 1, got {jobs}")
+    if not min_case_s >= 0.0:
+        raise ConfigError(f"--case-s must be at least 0, got {min_case_s}")
     cases = [
-        ScalingCase(s, p, seed, tuple(overrides))
+        ScalingCase(s, p, seed, tuple(overrides), float(min_case_s))
         for s in sorted(set(sizes), reverse=True)
         for p in planners
     ]

@@ -544,6 +544,15 @@ def bench(
     ] = "dfs,sf",
     seed: Annotated[int, typer.Option("--seed", min=0, help="Run seed (noise on).")] = 0,
     jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Parallel runs.")] = 2,
+    case_s: Annotated[
+        float,
+        typer.Option(
+            "--case-s",
+            min=0.0,
+            help="Run each case again until its runs add up to this many seconds (at most "
+            "9 runs; a step's time is its median over them); 0: once.",
+        ),
+    ] = 20.0,
     sets: SetOpt = None,
     rerun: Annotated[
         bool,
@@ -598,11 +607,12 @@ def bench(
         size_list = parse_int_list(sizes, "--sizes")
         planner_list = parse_name_list(planners, "--planners")
         t0 = time.perf_counter()
-        records = _bench_scaling(console, size_list, planner_list, seed, jobs, sets or [])
+        records = _bench_scaling(console, size_list, planner_list, seed, jobs, sets or [], case_s)
         doc["scaling"] = {
             "sizes": size_list,
             "planners": planner_list,
             "seed": seed,
+            "case_s": case_s,
             "wall_time_s": time.perf_counter() - t0,
             "runs": records,
         }
@@ -627,7 +637,13 @@ def bench(
 
 
 def _bench_scaling(
-    console: Any, sizes: list[int], planners: list[str], seed: int, jobs: int, sets: list[str]
+    console: Any,
+    sizes: list[int],
+    planners: list[str],
+    seed: int,
+    jobs: int,
+    sets: list[str],
+    case_s: float,
 ) -> list[dict[str, Any]]:
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
@@ -660,15 +676,16 @@ def _bench_scaling(
                 if plain:
                     console.print(
                         f"campus x{r['scale']} {r['planner']}: {r['status']}, "
-                        f"{r['n_steps']} steps in {r['wall_time_s']:.1f} s"
+                        f"{r['n_steps']} steps in {r['wall_time_s']:.1f} s ({r['case_runs']} runs)"
                     )
                 progress.update(
                     tasks[(r["scale"], r["planner"])],
-                    info=f"{r['status']}: {r['n_steps']} steps in {r['wall_time_s']:.1f} s",
+                    info=f"{r['status']}: {r['n_steps']} steps in {r['wall_time_s']:.1f} s"
+                    f" ({r['case_runs']} runs)",
                 )
                 progress.stop_task(tasks[(r["scale"], r["planner"])])
 
-        return scaling_benchmark(sizes, planners, seed, jobs, sets, on_progress)
+        return scaling_benchmark(sizes, planners, seed, jobs, sets, on_progress, case_s)
 
 
 def _part_ms(record: dict[str, Any], part: str) -> str:
@@ -684,11 +701,12 @@ def _print_scaling(console: Any, records: list[dict[str, Any]]) -> None:
     t = Table(
         title="scaling: decision time per step on campus worlds (noise on)",
         box=box.SIMPLE_HEAD,
-        caption="q4/q1: median of the last quarter of steps over the first; "
+        caption="runs: runs of the case, each step's time the median over them; "
+        "q4/q1: median of the last quarter of steps over the first; "
         "med/x1: median over the same planner's at x1; slam, map, plan: medians of the parts "
         "of the decision time, ms; peak MB: the run's peak resident memory",
     )
-    for col in ("size", "planner", "status", "cov.", "nodes", "steps"):
+    for col in ("size", "planner", "status", "cov.", "nodes", "steps", "runs"):
         t.add_column(col, justify="left" if col in ("planner", "status") else "right")
     for col in ("med ms", "slam", "map", "plan", "p95 ms", "max ms", "q4/q1", "med/x1"):
         t.add_column(col, justify="right")
@@ -703,6 +721,7 @@ def _print_scaling(console: Any, records: list[dict[str, Any]]) -> None:
             f"{r['coverage']:.3f}",
             str(r["n_nodes"]),
             str(r["n_steps"]),
+            str(r.get("case_runs", 1)),
             f"{dt['median'] * 1e3:.1f}",
             *(_part_ms(r, p) for p in ("slam", "map", "planning")),
             f"{dt['p95'] * 1e3:.1f}",

@@ -12,11 +12,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
 from explore_slam import experiment
-from explore_slam.bench import ScalingCase, add_median_ratios, scaling_config
+from explore_slam.bench import ScalingCase, add_median_ratios, scaling_benchmark, scaling_config
 from explore_slam.errors import ConfigError, RunFolderError
 from explore_slam.sweep import (
     SweepSpec,
@@ -360,6 +361,41 @@ def test_scaling_budgets_and_median_ratios() -> None:
         ("sf", 4),
     ]
     assert [r["median_ratio"] for r in out] == pytest.approx([1.0, 1.5, 1.0, 5.0])
+
+
+def test_a_short_case_runs_again_and_each_step_is_its_median(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # A case whose run is short runs again (the same seed: the same steps) until its runs add
+    # up to min_time_s; each step's time, in total and per part, is its median over the runs.
+    from explore_slam.bench import MAX_CASE_RUNS, run_scaling_case
+    from explore_slam.runner import warm_up
+    from explore_slam.strategies.base import PARTS
+
+    warm_up()  # its own runs, once per process, before any is counted
+    outcomes = []
+    real_run = experiment.run
+
+    def recorded(*args, **kwargs):  # type: ignore[no-untyped-def]
+        res = real_run(*args, **kwargs)
+        outcomes.append(res.outcome)
+        return res
+
+    monkeypatch.setattr(experiment, "run", recorded)
+    once = run_scaling_case(ScalingCase(1, "sf", 0))
+    assert once["case_runs"] == 1 and len(outcomes) == 1
+    outcomes.clear()
+    rec = run_scaling_case(ScalingCase(1, "sf", 0, (), min_time_s=1e9))
+    assert rec["case_runs"] == len(outcomes) == MAX_CASE_RUNS
+    assert rec["n_steps"] == once["n_steps"] == len(rec["decision_times_s"])
+    runs = np.array([o.decision_times_s for o in outcomes])
+    np.testing.assert_allclose(rec["decision_times_s"], np.median(runs, axis=0))
+    assert rec["decision_time_s"]["median"] == pytest.approx(np.median(np.median(runs, axis=0)))
+    for p in PARTS:
+        parts = np.median([o.part_times_s(p) for o in outcomes], axis=0)
+        assert rec[f"{p}_time_s"]["median"] == pytest.approx(np.median(parts))
+    with pytest.raises(ConfigError, match="--case-s"):
+        scaling_benchmark([1], ["sf"], min_case_s=-1.0)
 
 
 # ------------------------------------------------------------- folders of worlds
