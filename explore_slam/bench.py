@@ -290,13 +290,14 @@ def scaling_benchmark(
     sizes: Sequence[int] = SCALING_SIZES,
     planners: Sequence[str] = ("dfs", "sf"),
     seed: int = 0,
-    jobs: int = 2,
+    jobs: int = 1,
     overrides: Sequence[str] = (),
     on_progress: Callable[[str, Any], None] | None = None,
     min_case_s: float = MIN_CASE_S,
 ) -> list[dict[str, Any]]:
     """Run every (size, planner) on ``campus:x<size>`` in ``jobs`` processes (largest first,
-    so the longest run starts at once) and return the records of :func:`run_scaling_case`
+    so the longest run starts at once; one at a time by default, since a run timed beside
+    another runs under its load) and return the records of :func:`run_scaling_case`
     with ``median_ratio`` (see :func:`add_median_ratios`). Each case runs again until its
     runs add up to ``min_case_s`` seconds (at most :data:`MAX_CASE_RUNS` runs).
 

@@ -543,7 +543,15 @@ def bench(
         str, typer.Option("--planners", help=f"Planners, comma-separated, of: {PLANNER_NAMES}.")
     ] = "dfs,sf",
     seed: Annotated[int, typer.Option("--seed", min=0, help="Run seed (noise on).")] = 0,
-    jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Parallel runs.")] = 2,
+    jobs: Annotated[
+        int,
+        typer.Option(
+            "--jobs",
+            "-j",
+            min=1,
+            help="Parallel runs (default 1: a run beside another is timed under its load).",
+        ),
+    ] = 1,
     case_s: Annotated[
         float,
         typer.Option(
@@ -676,16 +684,22 @@ def _bench_scaling(
                 if plain:
                     console.print(
                         f"campus x{r['scale']} {r['planner']}: {r['status']}, "
-                        f"{r['n_steps']} steps in {r['wall_time_s']:.1f} s ({r['case_runs']} runs)"
+                        f"{r['n_steps']} steps in {r['wall_time_s']:.1f} s ({_runs(r)})"
                     )
                 progress.update(
                     tasks[(r["scale"], r["planner"])],
                     info=f"{r['status']}: {r['n_steps']} steps in {r['wall_time_s']:.1f} s"
-                    f" ({r['case_runs']} runs)",
+                    f" ({_runs(r)})",
                 )
                 progress.stop_task(tasks[(r["scale"], r["planner"])])
 
         return scaling_benchmark(sizes, planners, seed, jobs, sets, on_progress, case_s)
+
+
+def _runs(record: dict[str, Any]) -> str:
+    """How many runs a scaling case had, in words."""
+    n = int(record.get("case_runs", 1))
+    return f"{n} run" if n == 1 else f"{n} runs"
 
 
 def _part_ms(record: dict[str, Any], part: str) -> str:
