@@ -39,13 +39,11 @@ def check(
     clean, wrong = explore(world, 0.0, extra), explore(world, fraction, extra)
     assert "wrong_matches" not in clean
     assert clean["status"] == wrong["status"] == "complete"
-    if open_gate:
-        # Every wrong match in the graph: the robust loss alone must keep the map from getting
-        # worse. (Better is possible: the route changes with the matches, and corridor's
-        # clean run node by node is one of its less accurate ones.)
-        assert wrong["map_accuracy"] >= clean["map_accuracy"] - 0.01
-    else:
-        assert abs(wrong["map_accuracy"] - clean["map_accuracy"]) <= 0.01
+    # No worse than the clean run's map. Better is possible, gate or no gate: a refused match
+    # is not the right match the clean run made there, so the route changes with the matches
+    # (corridor node by node, start 1: 0.9817 clean, 0.9971 with none of its 15 wrong matches
+    # through the gate), and corridor's clean run node by node is one of its less accurate.
+    assert wrong["map_accuracy"] >= clean["map_accuracy"] - 0.01
     assert wrong["coverage"] >= 0.99
     assert wrong["contacts"] == 0
     total = wrong["wrong_matches"]
