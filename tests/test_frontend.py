@@ -142,14 +142,20 @@ def test_registration_with_earlier_scans_corrects_the_graph() -> None:
     assert after[0] < 0.02 and after[1] < 0.005
 
 
-def test_registration_refused_by_the_gate_adds_nothing() -> None:
+def _two_scans_half_a_metre_apart() -> tuple[list[gtsam.Pose2], list[Scan], FrontEnd, PoseGraph]:
+    """Two true poses 0.5 m apart in the room, a scan from each, a front end, and a pose
+    graph holding only the prior on key 0."""
     rng = np.random.default_rng(8)
     world = room_world()
     truth = [gtsam.Pose2(3.0, 5.0, 0.1), gtsam.Pose2(3.5, 5.0, 0.1)]
     scans = [_scan(world, p, rng) for p in truth]
-    fe = _frontend()
     g = PoseGraph(SlamConfig())
     g.add_prior(0, gtsam.Pose2())
+    return truth, scans, _frontend(), g
+
+
+def test_registration_refused_by_the_gate_adds_nothing() -> None:
+    truth, scans, fe, g = _two_scans_half_a_metre_apart()
     # The graph is sure (1 mm, 1 mrad) of a relative pose 0.15 m off the truth: ICP finds
     # the truth, and the gate refuses it.
     sure = np.diag([1e-3**2, 1e-3**2, 1e-3**2])
@@ -164,13 +170,7 @@ def test_prediction_covariance_is_asked_only_for_registrations_that_pass_icp(
 ) -> None:
     # The joint marginal behind a registration's gate costs more as the graph grows: it is
     # computed for the registrations ICP accepts, not for those it refuses.
-    rng = np.random.default_rng(8)
-    world = room_world()
-    truth = [gtsam.Pose2(3.0, 5.0, 0.1), gtsam.Pose2(3.5, 5.0, 0.1)]
-    scans = [_scan(world, p, rng) for p in truth]
-    fe = _frontend()
-    g = PoseGraph(SlamConfig())
-    g.add_prior(0, gtsam.Pose2())
+    truth, scans, fe, g = _two_scans_half_a_metre_apart()
     g.add_odometry(0, 1, truth[0].between(truth[1]), 0.5)
     asked: list[tuple[int, int]] = []
     joint = PoseGraph.between_covariance

@@ -119,6 +119,17 @@ class MatchResult:
         return np.asarray(0.5 * (out + out.T))
 
 
+def prior_sigmas(cov: np.ndarray) -> tuple[float, float] | None:
+    """Standard deviations ``(xy_m, theta_rad)`` of a pose covariance (3, 3): along the widest
+    x/y direction (the largest eigenvalue of the x/y block, so the frame of x, y does not
+    matter), and in heading; None for a covariance of another shape or not finite."""
+    cov = np.asarray(cov, dtype=float)
+    if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+        return None
+    xy_var = float(np.max(np.linalg.eigvalsh(0.5 * (cov[:2, :2] + cov[:2, :2].T))))
+    return math.sqrt(max(xy_var, 0.0)), math.sqrt(max(float(cov[2, 2]), 0.0))
+
+
 def window_from_covariance(cov: np.ndarray, config: SlamConfig) -> tuple[float, float]:
     """Search-window half-widths ``(xy_m, theta_rad)`` from a pose covariance (3, 3).
 
@@ -128,13 +139,11 @@ def window_from_covariance(cov: np.ndarray, config: SlamConfig) -> tuple[float, 
     ``[WINDOW_THETA_MIN_RAD, WINDOW_THETA_MAX_RAD]``. A non-finite covariance gives the largest
     window.
     """
-    cov = np.asarray(cov, dtype=float)
-    k = config.match_window_sigmas
-    if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+    sigmas = prior_sigmas(cov)
+    if sigmas is None:
         return config.match_window_max_m, WINDOW_THETA_MAX_RAD
-    xy_var = float(np.max(np.linalg.eigvalsh(0.5 * (cov[:2, :2] + cov[:2, :2].T))))
-    xy = k * math.sqrt(max(xy_var, 0.0))
-    th = k * math.sqrt(max(float(cov[2, 2]), 0.0))
+    k = config.match_window_sigmas
+    xy, th = k * sigmas[0], k * sigmas[1]
     lo, hi = config.match_window_min_m, max(config.match_window_min_m, config.match_window_max_m)
     return min(max(xy, lo), hi), min(max(th, WINDOW_THETA_MIN_RAD), WINDOW_THETA_MAX_RAD)
 

@@ -57,6 +57,7 @@ from explore_slam.slam.scan_match import (
     MatchMap,
     match_scan,
     prepare_map,
+    prior_sigmas,
     window_from_covariance,
 )
 from explore_slam.strategies.base import (
@@ -700,10 +701,10 @@ class LocalTreeStrategy(Strategy):
         of it, in x/y (the widest direction) plus in heading at ``range_m`` (metres), are
         within ICP's first pairing distance, ``icp_max_distance_m``."""
         s = self.cfg.slam
-        if not (s.icp and s.icp_first) or not np.all(np.isfinite(cov)):
+        sigmas = prior_sigmas(cov) if s.icp and s.icp_first else None
+        if sigmas is None:
             return False
-        xy_var = float(np.max(np.linalg.eigvalsh(0.5 * (cov[:2, :2] + cov[:2, :2].T))))
-        spread = math.sqrt(max(xy_var, 0.0)) + range_m * math.sqrt(max(float(cov[2, 2]), 0.0))
+        spread = sigmas[0] + range_m * sigmas[1]
         return s.match_window_sigmas * spread <= s.icp_max_distance_m
 
     def _match_map(self, node: int, grid: OccupancyGrid) -> MatchMap:
