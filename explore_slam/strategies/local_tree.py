@@ -45,6 +45,7 @@ from explore_slam.frontier import (
     context_cells,
     detect_frontiers,
     frontier_cells,
+    lattice_offset,
     segment_frontiers,
 )
 from explore_slam.grid import GridFrame, OccupancyGrid, transform_xy
@@ -367,8 +368,8 @@ class LocalTreeStrategy(Strategy):
             (f.origin[0] - pad * f.resolution, f.origin[1] - pad * f.resolution),
             (f.shape[0] + 2 * pad, f.shape[1] + 2 * pad),
         )
-        merged = self.atlas.render_maps(maps, self._grid_frame(node), big)
         robot_xy = _apply(grid_pose.inverse(), (0.0, 0.0))
+        merged = self._merged_around(self._grid_frame(node), robot_xy, maps, big)
         if fcfg.cross_check == "paper":
             found = detect_frontiers(grid, robot_xy, fcfg, merged=merged)
             self.count_drop(
@@ -855,13 +856,41 @@ class LocalTreeStrategy(Strategy):
     ) -> OccupancyGrid:
         """The merged ``maps`` over the ``explorer.window_m`` square around ``center`` (metres,
         in the frame ``frame_pose``), a copy the caller may change. A step asks for the same
-        window more than once (its children's paths, then its re-validation); the render is
-        kept while the map DB is unchanged (:attr:`Atlas.version`), so it is made once."""
+        window more than once (its frontiers, its children's paths, then its re-validation);
+        the render is kept while the map DB is unchanged (:attr:`Atlas.version`), so it is
+        made once."""
+        return self._window_render(frame_pose, center, maps).copy()
+
+    def _window_render(
+        self, frame_pose: gtsam.Pose2, center: tuple[float, float], maps: set[int]
+    ) -> OccupancyGrid:
+        """The kept render of :meth:`_window` itself (not to be changed)."""
         key = self._window_key(frame_pose, center, maps)
         if self._window_cache is None or self._window_cache[0] != key:
             frame = self._window_frame(center)
             self._window_cache = (key, self.atlas.render_maps(maps, frame_pose, frame), None)
-        return self._window_cache[1].copy()
+        return self._window_cache[1]
+
+    def _merged_around(
+        self,
+        frame_pose: gtsam.Pose2,
+        center: tuple[float, float],
+        maps: set[int],
+        frame: GridFrame,
+    ) -> OccupancyGrid:
+        """The merged ``maps`` over ``frame`` (in the frame ``frame_pose``), cut out of the
+        window around ``center`` (:meth:`_window`) when that covers it: the node's frontiers
+        and its paths then come from one render. Rendered alone otherwise (a window smaller
+        than a local map and its margin). The cut is cell for cell the render of ``frame``:
+        both lie on the estimate frame's lattice and every cell is resampled on its own."""
+        window = self._window_render(frame_pose, center, maps)
+        try:
+            dr, dc = lattice_offset(frame, window.frame)
+        except ValueError:
+            return self.atlas.render_maps(maps, frame_pose, frame)
+        rows, cols = frame.shape
+        cut = window.logodds[dr : dr + rows, dc : dc + cols].copy()
+        return OccupancyGrid(cut, frame, self.cfg.grid)
 
     def _window_key(
         self, frame_pose: gtsam.Pose2, center: tuple[float, float], maps: set[int]
