@@ -45,6 +45,7 @@ from explore_slam.config import FrontierConfig, NavigationConfig
 from explore_slam.grid import FREE, OCCUPIED, UNKNOWN
 from explore_slam.navigation import (
     START_SNAP_M,
+    clear_of,
     distance_field,
     extract_path,
     free_distance,
@@ -141,21 +142,32 @@ def _between_centres(
     has a midpoint between its two middle cells half a cell farther: this mask passes the
     first and not the second.
     """
-    occupied = tri == OCCUPIED
-    rows, cols = occupied.shape
-    lattice = np.ones((2 * rows - 1, 2 * cols - 1), dtype=np.uint8)
-    lattice[::2, ::2] = ~occupied
-    d = cv2.distanceTransform(lattice, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) / 2.0
+    occupied = (tri == OCCUPIED).view(np.uint8)
     need_centre = robot_radius_m / resolution + 0.5 - 1e-6
     need_mid = (robot_radius_m + margin_m) / resolution + 0.5 - 1e-6
+    centre = _nothing_within(occupied, need_centre, 0.0, 0.0)
     mid = np.zeros(occupied.shape, dtype=bool)
-    across = d[::2, 1::2] >= need_mid  # between (i, j) and (i, j + 1)
+    across = _nothing_within(occupied, need_mid, 0.0, 0.5)[:, :-1]  # (i, j) to (i, j + 1)
     mid[:, :-1] |= across
     mid[:, 1:] |= across
-    down = d[1::2, ::2] >= need_mid  # between (i, j) and (i + 1, j)
+    down = _nothing_within(occupied, need_mid, 0.5, 0.0)[:-1, :]  # (i, j) to (i + 1, j)
     mid[:-1, :] |= down
     mid[1:, :] |= down
-    return np.asarray((tri == FREE) & (d[::2, ::2] >= need_centre) & mid)
+    return np.asarray((tri == FREE) & centre & mid)
+
+
+def _nothing_within(marked: np.ndarray, radius_cells: float, dr: float, dc: float) -> np.ndarray:
+    """bool: cells ``(i, j)`` whose point ``(i + dr, j + dc)`` (a centre, or the midpoint
+    towards a neighbour with a half) lies at least ``radius_cells`` from the centre of every
+    cell of ``marked`` (uint8; outside the grid nothing is marked): a dilation of ``marked``
+    by the offsets nearer than that."""
+    r = math.ceil(radius_cells) + 1
+    off = np.arange(-r, r + 2)  # marked cell = point cell + offset; the half shifts one way
+    di = off[:, None] - dr
+    dj = off[None, :] - dc
+    kernel = (di * di + dj * dj < radius_cells * radius_cells).astype(np.uint8)
+    near = cv2.dilate(marked, kernel, anchor=(r, r), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return np.asarray(near == 0)
 
 
 def tight_margin_m(resolution: float) -> float:
@@ -184,8 +196,7 @@ def known_space_mask(
     need = (robot_radius_m + resolution / math.sqrt(2.0)) / resolution + 0.5
     known = np.zeros((tristate.shape[0] + 2, tristate.shape[1] + 2), dtype=np.uint8)
     known[1:-1, 1:-1] = tristate != UNKNOWN  # the zero border: outside is unknown
-    d = cv2.distanceTransform(known, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-    return np.ascontiguousarray(traversable & (d >= need))
+    return np.ascontiguousarray(traversable & clear_of(known, need)[1:-1, 1:-1])
 
 
 @dataclass(frozen=True)

@@ -54,21 +54,44 @@ _TIE_EPS = 1e-9
 # --------------------------------------------------------------------------- mask
 
 
-def _clear_of(source_is_zero: np.ndarray, need_cells: float) -> np.ndarray:
+_DILATE_MAX_CELLS = 10
+"""Up to this disc radius (cells) :func:`clear_of` dilates the cells to keep away from by the
+disc; beyond it one exact distance transform is cheaper (measured: at a 4-cell radius the
+dilation takes a tenth of the transform's time, at 14 cells as long)."""
+
+
+def disc_offsets(k_min: int) -> np.ndarray:
+    """uint8 ``(2r + 1, 2r + 1)`` kernel of the integer offsets ``(di, dj)`` with ``di^2 + dj^2
+    < k_min`` (centred): the cells nearer than ``sqrt(k_min)`` to the centre cell."""
+    r = math.isqrt(max(k_min - 1, 0))
+    ii, jj = np.mgrid[-r : r + 1, -r : r + 1]
+    return np.ascontiguousarray((ii * ii + jj * jj < k_min).astype(np.uint8))
+
+
+def clear_of(source_is_zero: np.ndarray, need_cells: float) -> np.ndarray:
     """Bool mask: cells whose centre is at least ``need_cells`` from every zero cell's centre.
 
-    ``source_is_zero`` is uint8 ``(rows, cols)`` with 0 on the cells to keep away from.
-    The exact Euclidean distance transform returns ``sqrt(k)`` for integer squared
-    distances ``k`` (as float32), so the test ``k >= need^2`` becomes one float32
-    comparison against ``sqrt(ceil(need^2))`` without rounding surprises.
+    ``source_is_zero`` is uint8 ``(rows, cols)`` with 0 on the cells to keep away from
+    (cells outside the array are not among them). Centres lie on the integer lattice, so
+    the test is ``k >= k_min`` on integer squared distances ``k``, with ``k_min = ceil(need^2)``:
+    a cell fails when a zero cell lies within the disc of the offsets ``k < k_min``. Small
+    discs dilate the zero cells by that disc (:func:`disc_offsets`); large ones compare the
+    exact Euclidean distance transform by its square: ``d^2 >= k_min - 1/2`` holds for the
+    transform's ``d ~ sqrt(k)`` (float32, an ulp either way) exactly when ``k >= k_min``,
+    where ``d >= sqrt(k_min)`` would not (OpenCV's ``sqrt(37)`` is an ulp below NumPy's).
+    Both give the same mask.
     """
     if need_cells <= 0.0:
         return np.ones(source_is_zero.shape, dtype=bool)
     k_min = math.ceil(need_cells * need_cells - _TIE_EPS)
     if k_min <= 1:
         return source_is_zero != 0
+    if math.isqrt(k_min - 1) <= _DILATE_MAX_CELLS:
+        zero = (source_is_zero == 0).view(np.uint8)
+        near = cv2.dilate(zero, disc_offsets(k_min), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        return np.asarray(near == 0)
     d = cv2.distanceTransform(source_is_zero, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return np.asarray(d >= np.sqrt(np.float32(k_min)))
+    return np.asarray(d.astype(np.float64) ** 2 >= k_min - 0.5)
 
 
 def traversable_mask(
@@ -96,12 +119,12 @@ def traversable_mask(
         raise ValueError(f"resolution must be positive, got {resolution}")
     free = tristate == FREE
     need_occ = (robot_radius_m + config.clearance_margin_m) / resolution + 0.5
-    out = free & _clear_of((tristate != OCCUPIED).astype(np.uint8), need_occ)
+    out = free & clear_of((tristate != OCCUPIED).astype(np.uint8), need_occ)
     if config.unknown_clearance_m > 0.0:
         need_unk = config.unknown_clearance_m / resolution + 0.5
         known = np.zeros((tristate.shape[0] + 2, tristate.shape[1] + 2), dtype=np.uint8)
         known[1:-1, 1:-1] = tristate != UNKNOWN  # the zero border: outside is unknown
-        out &= _clear_of(known, need_unk)[1:-1, 1:-1]
+        out &= clear_of(known, need_unk)[1:-1, 1:-1]
     return np.ascontiguousarray(out)
 
 

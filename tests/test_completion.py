@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from explore_slam.completion import (
+    _between_centres,
     check_completion,
     frontier_mask,
     path_on_safest,
@@ -200,3 +201,31 @@ def test_a_driven_line_never_opens_an_occupied_cell() -> None:
     # Where the driven cells add nothing to the loosest mask there is no extra tier.
     inside = _driven(tri.shape, [(20, 10), (20, 30)])
     assert [n for n, _ in safe_masks(tri, RES, RADIUS, NAV, inside)][-1] != "driven"
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_between_centres_brute_force(seed: int) -> None:
+    # The disc clears the occupied squares at the centre (no margin) and, with the margin, at
+    # the midpoint towards a 4-neighbour: distances measured point to occupied centre, less
+    # half a cell, by brute force.
+    rng = np.random.default_rng(900 + seed)
+    rows, cols = int(rng.integers(6, 30)), int(rng.integers(6, 30))
+    tri = np.full((rows, cols), FREE, dtype=np.int8)
+    tri[rng.random((rows, cols)) < 0.06] = OCCUPIED
+    tri[rng.random((rows, cols)) < 0.05] = UNKNOWN
+    res = float(rng.choice([0.05, 0.1]))
+    radius, margin = float(rng.uniform(0.1, 0.35)), float(rng.uniform(0.0, 0.07))
+    occ = np.argwhere(tri == OCCUPIED).astype(float)
+
+    def clear(p: tuple[float, float], need_m: float) -> bool:
+        if not len(occ):
+            return True
+        d = np.sqrt(((occ - p) ** 2).sum(axis=1)).min()
+        return bool((d - 0.5) * res >= need_m - 1e-6 * res)
+
+    expect = np.zeros((rows, cols), dtype=bool)
+    for r, c in np.argwhere(tri == FREE):
+        mids = [(r, c + s / 2) for s in (-1, 1) if 0 <= c + s < cols]
+        mids += [(r + s / 2, c) for s in (-1, 1) if 0 <= r + s < rows]
+        expect[r, c] = clear((r, c), radius) and any(clear(m, radius + margin) for m in mids)
+    np.testing.assert_array_equal(_between_centres(tri, res, radius, margin), expect)

@@ -16,6 +16,7 @@ from explore_slam.grid import FREE, OCCUPIED, UNKNOWN, GridFrame, OccupancyGrid
 from explore_slam.navigation import (
     START_SNAP_M,
     Path,
+    clear_of,
     distance_field,
     extract_path,
     free_distance,
@@ -248,6 +249,37 @@ def test_traversable_mask_brute_force(seed: int) -> None:
     got = traversable_mask(tri, res, radius, cfg)
     assert got.dtype == bool and got.shape == tri.shape
     np.testing.assert_array_equal(got, brute_force_mask(tri, res, radius, cfg))
+
+
+@pytest.mark.parametrize("need", [0.5, 1.0, 1.5, 2.9, 3.0, math.sqrt(37), 6.07, 10.2, 11.0, 14.5])
+def test_clear_of_brute_force(need: float) -> None:
+    # Small discs are dilated, large ones (past 10 cells) go through the distance transform:
+    # the same exact test k >= ceil(need^2) on integer squared distances either way.
+    rng = np.random.default_rng(int(need * 100))
+    source = (rng.random((31, 47)) > 0.01).astype(np.uint8)
+    zeros = np.argwhere(source == 0)
+    k_min = math.ceil(need * need - 1e-9)
+    rr, cc = np.mgrid[0:31, 0:47]
+    k = ((rr[..., None] - zeros[:, 0]) ** 2 + (cc[..., None] - zeros[:, 1]) ** 2).min(axis=2)
+    np.testing.assert_array_equal(clear_of(source, need), k >= k_min)
+
+
+def test_clear_of_counts_a_cell_exactly_at_the_distance_as_clear() -> None:
+    # Offsets (1, 6) and (6, 1) lie at sqrt(37): OpenCV's distance for them is an ulp below
+    # NumPy's sqrt(37), which a float comparison would count as too near.
+    for size in (15, 60):  # dilated; and, with the same need, the transform's path below
+        source = np.ones((size, size), dtype=np.uint8)
+        source[0, 0] = 0
+        got = clear_of(source, math.sqrt(37))
+        assert got[1, 6] and got[6, 1] and not got[0, 6] and not got[6, 0]
+
+
+def test_clear_of_large_disc_tie_goes_through_the_transform() -> None:
+    source = np.ones((40, 40), dtype=np.uint8)
+    source[0, 0] = 0
+    need = math.sqrt(11 * 11 + 6 * 6)  # 157: past the dilation's 10 cells
+    got = clear_of(source, need)
+    assert got[11, 6] and got[6, 11] and not got[11, 5] and not got[0, 12]
 
 
 def test_traversable_mask_radius_known_answer() -> None:
