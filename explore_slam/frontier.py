@@ -71,14 +71,21 @@ _EPS = 1e-9
 
 
 # ---------------------------------------------------------------------------- steps 1-2
-def frontier_cells(grid: OccupancyGrid, config: FrontierConfig) -> np.ndarray:
+def frontier_cells(
+    grid: OccupancyGrid,
+    config: FrontierConfig,
+    roi: tuple[int, int, int, int] | None = None,
+) -> np.ndarray:
     """Frontier cells of one grid (steps 1-2): bool ``(rows, cols)``.
 
     A frontier cell is a known-free cell on the free/unknown boundary (snapped Canny edge, no
     occupied 8-neighbour) whose window entropy sum H (Eq. 2, bits) exceeds
     ``config.entropy_tolerance``. Free/occupied/unknown follow ``grid.config.known_threshold``.
+    ``roi = (r0, r1, c0, c1)`` (half-open cells): only that region is looked at, with the
+    same answer there as for the whole grid (False elsewhere); it reads the grid up to
+    :func:`context_cells` beyond the region.
     """
-    return _detect(grid, config, None).full(grid.shape)[1]
+    return _detect(grid, config, roi).full(grid.shape)[1]
 
 
 @dataclass(frozen=True)

@@ -566,6 +566,22 @@ def test_context_cells_margin_gives_the_larger_maps_frontier(
     assert np.array_equal(got, want)
 
 
+@settings(max_examples=100, deadline=None)
+@given(g=grids(), cfg=configs, box=st.tuples(*(st.floats(0.0, 1.0) for _ in range(4))))
+def test_frontier_cells_of_a_region_are_the_whole_grids_there(
+    g: np.ndarray, cfg: FrontierConfig, box: tuple[float, float, float, float]
+) -> None:
+    rows, cols = g.shape
+    r0, r1 = sorted(int(f * rows) for f in box[:2])
+    c0, c1 = sorted(int(f * cols) for f in box[2:])
+    grid = grid_of(g, 1.0)
+    got = frontier_cells(grid, cfg, (r0, r1 + 1, c0, c1 + 1))
+    want = frontier_cells(grid, cfg)
+    inside = np.zeros(g.shape, dtype=bool)
+    inside[r0 : r1 + 1, c0 : c1 + 1] = True
+    assert np.array_equal(got[inside], want[inside]) and not got[~inside].any()
+
+
 def test_larger_merged_map_drops_a_border_frontier_known_beyond() -> None:
     """A cell on the current grid's border borders the unknown outside it; a merged map that
     covers more and knows what lies beyond drops it, one that stops at the border cannot."""

@@ -441,16 +441,17 @@ def test_child_whose_frontier_became_known_after_a_merge_is_retired() -> None:
 
 
 def test_kept_windows_and_match_maps_equal_fresh_ones(monkeypatch: pytest.MonkeyPatch) -> None:
-    # A window kept from earlier in a step (and its frontier), and a node's grid kept
-    # prepared for the matcher, must equal what rendering and preparing afresh give at the
+    # A window kept from earlier in a step, the maps cut out of it (a node's frontier test),
+    # the frontier looked at only around a few cells (re-validation), and a node's grid kept
+    # prepared for the matcher must equal what rendering and preparing afresh give at the
     # moment they are used, through merges and pose corrections (noise on: the graph moves).
-    # (bfs: its search revalidates the family it is on more than once in a step; dfs's
-    # decision takes this arrival's window from the registration, checked below.)
+    # (bfs: its search revalidates the family it is on more than once in a step.)
     from explore_slam.slam.scan_match import likelihood_field
 
-    seen = {"hits": 0, "windows": 0, "frontiers": 0, "match_maps": 0}
-    window = LocalTreeStrategy._window
-    frontier = LocalTreeStrategy._window_frontier
+    seen = {"hits": 0, "windows": 0, "cuts": 0, "frontiers": 0, "match_maps": 0}
+    window = LocalTreeStrategy._window_render
+    merged_around = LocalTreeStrategy._merged_around
+    frontier_near = LocalTreeStrategy._frontier_near
     match_map = LocalTreeStrategy._match_map
 
     def checked_window(self, frame_pose, center, maps):  # type: ignore[no-untyped-def]
@@ -463,11 +464,21 @@ def test_kept_windows_and_match_maps_equal_fresh_ones(monkeypatch: pytest.Monkey
         seen["windows"] += 1
         return got
 
-    def checked_frontier(self, key, grid):  # type: ignore[no-untyped-def]
-        got = frontier(self, key, grid)
-        mask = frontier_cells(grid, self.cfg.frontier).astype(np.uint8)
-        assert np.array_equal(got, cv2.dilate(mask, np.ones((5, 5), np.uint8)).astype(bool))
-        seen["frontiers"] += 1
+    def checked_merged_around(self, frame_pose, center, maps, frame):  # type: ignore[no-untyped-def]
+        got = merged_around(self, frame_pose, center, maps, frame)
+        fresh = self.atlas.render_maps(maps, frame_pose, frame)
+        assert got.frame == fresh.frame and np.array_equal(got.logodds, fresh.logodds)
+        seen["cuts"] += 1
+        return got
+
+    def checked_frontier_near(self, frame_pose, center, maps, cells):  # type: ignore[no-untyped-def]
+        got = frontier_near(self, frame_pose, center, maps, cells)
+        whole = self.atlas.render_maps(maps, frame_pose, self._window_frame(center))
+        mask = frontier_cells(whole, self.cfg.frontier).astype(np.uint8)
+        want = cv2.dilate(mask, np.ones((5, 5), np.uint8)).astype(bool)
+        assert got.shape == want.shape
+        assert np.array_equal(got[cells[:, 0], cells[:, 1]], want[cells[:, 0], cells[:, 1]])
+        seen["frontiers"] += len(cells) > 0
         return got
 
     def checked_match_map(self, node, grid):  # type: ignore[no-untyped-def]
@@ -477,8 +488,9 @@ def test_kept_windows_and_match_maps_equal_fresh_ones(monkeypatch: pytest.Monkey
         seen["match_maps"] += 1
         return got
 
-    monkeypatch.setattr(LocalTreeStrategy, "_window", checked_window)
-    monkeypatch.setattr(LocalTreeStrategy, "_window_frontier", checked_frontier)
+    monkeypatch.setattr(LocalTreeStrategy, "_window_render", checked_window)
+    monkeypatch.setattr(LocalTreeStrategy, "_merged_around", checked_merged_around)
+    monkeypatch.setattr(LocalTreeStrategy, "_frontier_near", checked_frontier_near)
     monkeypatch.setattr(LocalTreeStrategy, "_match_map", checked_match_map)
     res = run(
         parse_config(
@@ -487,7 +499,7 @@ def test_kept_windows_and_match_maps_equal_fresh_ones(monkeypatch: pytest.Monkey
     )
     assert res.result["n_loop_closures"] > 0
     assert seen["hits"] > 0 and seen["windows"] > seen["hits"]
-    assert seen["frontiers"] > 0 and seen["match_maps"] > 0
+    assert seen["cuts"] > 0 and seen["frontiers"] > 0 and seen["match_maps"] > 0
 
 
 def test_kept_masks_arrival_window_and_paths_equal_fresh_ones(

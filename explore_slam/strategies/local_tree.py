@@ -164,9 +164,8 @@ class LocalTreeStrategy(Strategy):
         """Each node's scan prepared for ICP (search tree, normals), made on first use."""
         self._match_maps: dict[int, MatchMap] = {}
         """Nodes' grids prepared for the correlative matcher, least recently used first."""
-        self._window_cache: tuple[tuple[object, ...], OccupancyGrid, np.ndarray | None] | None
-        self._window_cache = None
-        """The last window rendered (:meth:`_window`): its key, the grid, its frontier."""
+        self._window_cache: tuple[tuple[object, ...], OccupancyGrid] | None = None
+        """The last window rendered (:meth:`_window`): its key and the grid."""
         self._arrival_window: OccupancyGrid | None = None
         """The planning window of this arrival at a new node, built for its children's paths
         and used again to decide (:meth:`_planning_window`); None at other arrivals."""
@@ -868,7 +867,7 @@ class LocalTreeStrategy(Strategy):
         key = self._window_key(frame_pose, center, maps)
         if self._window_cache is None or self._window_cache[0] != key:
             frame = self._window_frame(center)
-            self._window_cache = (key, self.atlas.render_maps(maps, frame_pose, frame), None)
+            self._window_cache = (key, self.atlas.render_maps(maps, frame_pose, frame))
         return self._window_cache[1]
 
     def _merged_around(
@@ -906,42 +905,74 @@ class LocalTreeStrategy(Strategy):
     def _window_frame(self, center: tuple[float, float]) -> GridFrame:
         return GridFrame.around(center, self.cfg.explorer.window_m / 2, self.res)
 
-    def _window_frontier(self, key: tuple[object, ...], window: OccupancyGrid) -> np.ndarray:
-        """Frontier cells of the window of ``key`` (:meth:`_window`), grown by two cells; kept
-        with the window's render."""
-        cache = self._window_cache
-        if cache is not None and cache[0] == key and cache[2] is not None:
-            return cache[2]
-        mask = frontier_cells(window, self.cfg.frontier).astype(np.uint8)
-        mask = cv2.dilate(mask, np.ones((5, 5), np.uint8)).astype(bool)
-        if cache is not None and cache[0] == key:
-            self._window_cache = (key, cache[1], mask)
-        return mask
-
     @timed(PLANNING)
     def _revalidate(self, node: int) -> int:
-        """Retire unvisited children of ``node`` whose frontier is now known (after merges)."""
+        """Retire unvisited children of ``node`` whose frontier is now known (after merges).
+
+        A child stays while at least ``frontier.min_segment_cells`` of its frontier cells lie
+        within two cells of a frontier cell of the merged maps in ``node``'s window
+        (:meth:`_window`). Only the region around those cells is rendered and looked at (cut
+        from the window when that is rendered already): the frontier there is the window's,
+        cell for cell (:func:`~explore_slam.frontier.frontier_cells` of a region)."""
         children = self.tree.unvisited_children(node)
         if not children:
             return 0
         grid_pose = self.atlas.grid_poses[node]
         robot_g = _apply(grid_pose.inverse(), (0.0, 0.0))
         frame_pose, maps = self._grid_frame(node), self._cross_check_maps(node)
-        window = self._window(frame_pose, robot_g, maps)
-        mask = self._window_frontier(self._window_key(frame_pose, robot_g, maps), window)
+        window = self._window_frame(robot_g)
         to_grid = grid_pose.inverse()
-        retired = 0
+        cells = []
         for child in children:
             assert child.frontier_xy is not None
-            rc = window.frame.xy_to_cell(transform_xy(to_grid, child.frontier_xy))
-            inside = window.frame.contains(rc)
-            if not inside.any():
+            rc = window.xy_to_cell(transform_xy(to_grid, child.frontier_xy))
+            cells.append(rc[window.contains(rc)])
+        near = self._frontier_near(frame_pose, robot_g, maps, np.vstack(cells))
+        retired = 0
+        for child, rc in zip(children, cells, strict=True):
+            if not len(rc):
                 continue
-            still = int(mask[rc[inside, 0], rc[inside, 1]].sum())
-            if still < self.cfg.frontier.min_segment_cells:
+            if int(near[rc[:, 0], rc[:, 1]].sum()) < self.cfg.frontier.min_segment_cells:
                 self._retire(child.id, "frontier known after a merge")
                 retired += 1
         return retired
+
+    def _frontier_near(
+        self,
+        frame_pose: gtsam.Pose2,
+        center: tuple[float, float],
+        maps: set[int],
+        cells: np.ndarray,
+    ) -> np.ndarray:
+        """bool, the shape of the window around ``center`` (:meth:`_window`): within two cells
+        of a frontier cell of the merged ``maps``; exact at ``cells`` ((k, 2) window cells),
+        not looked at far from them."""
+        window = self._window_frame(center)
+        out = np.zeros(window.shape, dtype=bool)
+        if not len(cells):
+            return out
+        rows, cols = window.shape
+        grow = 2  # the 5 x 5 neighbourhood read at each cell
+        r0, c0 = (int(v) for v in np.maximum(cells.min(axis=0) - grow, 0))
+        r1, c1 = (int(v) for v in np.minimum(cells.max(axis=0) + grow + 1, (rows, cols)))
+        pad = context_cells(self.cfg.frontier)  # what the frontier test reads around them
+        s0, t0 = max(r0 - pad, 0), max(c0 - pad, 0)
+        s1, t1 = min(r1 + pad, rows), min(c1 + pad, cols)
+        res = window.resolution
+        part = GridFrame(
+            res,
+            (window.origin[0] + t0 * res, window.origin[1] + s0 * res),
+            (s1 - s0, t1 - t0),
+        )
+        cache = self._window_cache
+        if cache is not None and cache[0] == self._window_key(frame_pose, center, maps):
+            merged = self._merged_around(frame_pose, center, maps, part)
+        else:
+            merged = self.atlas.render_maps(maps, frame_pose, part)
+        roi = (r0 - s0, r1 - s0, c0 - t0, c1 - t0)
+        found = frontier_cells(merged, self.cfg.frontier, roi).view(np.uint8)
+        out[s0:s1, t0:t1] = cv2.dilate(found, np.ones((5, 5), np.uint8)).view(bool)
+        return out
 
     @timed(PLANNING)
     def _decide(self, info: Arrival, scan: Scan | None = None) -> Decision:
