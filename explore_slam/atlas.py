@@ -62,6 +62,9 @@ class Atlas:
         self._index: dict[int, int] = {}
         self._xy = np.zeros((0, 2))
         self._reach = np.zeros(0)
+        self._grid_geometry: dict[int, tuple[float, ...]] = {}
+        """Per node: its grid pose (x, y, theta), cell size, origin (x, y) and shape (rows,
+        cols), as one row for :meth:`render`."""
 
     # ------------------------------------------------------------- building
     def add_node(
@@ -84,6 +87,16 @@ class Atlas:
         self.version += 1
         self.grids[node_id] = grid
         self.grid_poses[node_id] = grid_pose if grid_pose is not None else gtsam.Pose2()
+        gp, f = self.grid_poses[node_id], grid.frame
+        self._grid_geometry[node_id] = (
+            gp.x(),
+            gp.y(),
+            gp.theta(),
+            f.resolution,
+            *f.origin,
+            f.shape[0],
+            f.shape[1],
+        )
         self.maps[map_id] = LocalMap(map_id, node_id, {node_id: gtsam.Pose2()})
         self.node_map[node_id] = map_id
         self.frame_pose[map_id] = estimate
@@ -203,10 +216,44 @@ class Atlas:
 
         ``placed`` pairs each node with its pose in the estimate frame; its grid is moved
         into the window (nearest cell, so values are not blurred) and log-odds are added,
-        then clamped: the map merge of Algorithm 1, line 8.
+        then clamped: the map merge of Algorithm 1, line 8. The placements (each window
+        pixel's source pixel in each grid, and the window pixels each grid covers) are
+        computed for all grids at once; only the resampling is done grid by grid.
         """
         acc = np.zeros(window.shape, dtype=np.float32)
-        frame_inv = frame_pose.inverse()
+        if placed:
+            moves, boxes = self._placements(placed, frame_pose, window)
+            for (k, _), m, (c0, r0, c1, r1) in zip(placed, moves, boxes.tolist(), strict=True):
+                if c0 >= c1 or r0 >= r1:
+                    continue
+                warped = cv2.warpAffine(
+                    self.grids[k].logodds,
+                    m,
+                    (c1 - c0, r1 - r0),
+                    flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                    borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=0.0,
+                )
+                view = acc[r0:r1, c0:c1]
+                # In place (OpenCV adds float32 as NumPy does, at a third of its time).
+                if cv2.add(view, warped, dst=view) is not view:
+                    view += warped
+        np.clip(acc, self.config.l_min, self.config.l_max, out=acc)
+        return OccupancyGrid(acc, window, self.config)
+
+    def _placements(
+        self, placed: list[tuple[int, gtsam.Pose2]], frame_pose: gtsam.Pose2, window: GridFrame
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """For each placed grid, the affine map (2, 3) from a pixel of its footprint in
+        ``window`` (offset to the footprint's corner) to its own pixel, and that footprint
+        ``(c0, r0, c1, r1)`` (int, :func:`_footprints`)."""
+        n = len(placed)
+        est = np.array([(p.x(), p.y(), p.theta()) for _, p in placed])
+        grid = np.array([self._grid_geometry[k] for k, _ in placed])
+        # The grid's frame in the window's frame: frame_pose^-1 * estimate * grid_pose.
+        f_inv = frame_pose.inverse()
+        t = _compose(_compose(np.array([[f_inv.x(), f_inv.y(), f_inv.theta()]]), est), grid[:, :3])
+        # Window pixel -> window frame (metres) -> grid frame -> grid pixel.
         res = window.resolution
         dst_to_f = np.array(
             [
@@ -215,37 +262,24 @@ class Atlas:
                 [0.0, 0.0, 1.0],
             ]
         )
-        rows, cols = window.shape
-        for k, pose in placed:
-            g = self.grids[k]
-            t_f_k = frame_inv.compose(pose).compose(self.grid_poses[k])
-            gres = g.frame.resolution
-            k_to_pix = np.array(
-                [
-                    [1.0 / gres, 0.0, -g.frame.origin[0] / gres - 0.5],
-                    [0.0, 1.0 / gres, -g.frame.origin[1] / gres - 0.5],
-                    [0.0, 0.0, 1.0],
-                ]
-            )
-            m = k_to_pix @ t_f_k.inverse().matrix() @ dst_to_f
-            # Only the window's cells the grid covers are resampled: its corners (cell
-            # edges) mapped into the window, a cell of margin for the rounding.
-            c0, r0, c1, r1 = _footprint(m, g.logodds.shape, rows, cols)
-            if c0 >= c1 or r0 >= r1:
-                continue
-            sub = m[:2].copy()
-            sub[:, 2] += m[:2, 0] * c0 + m[:2, 1] * r0
-            warped = cv2.warpAffine(
-                g.logodds,
-                sub,
-                (c1 - c0, r1 - r0),
-                flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=0.0,
-            )
-            acc[r0:r1, c0:c1] += warped
-        np.clip(acc, self.config.l_min, self.config.l_max, out=acc)
-        return OccupancyGrid(acc, window, self.config)
+        c, s = np.cos(t[:, 2]), np.sin(t[:, 2])
+        f_to_k = np.zeros((n, 3, 3))
+        f_to_k[:, 0, 0], f_to_k[:, 0, 1] = c, s
+        f_to_k[:, 1, 0], f_to_k[:, 1, 1] = -s, c
+        f_to_k[:, 0, 2] = -(c * t[:, 0] + s * t[:, 1])
+        f_to_k[:, 1, 2] = s * t[:, 0] - c * t[:, 1]
+        f_to_k[:, 2, 2] = 1.0
+        gres, gx0, gy0 = grid[:, 3], grid[:, 4], grid[:, 5]
+        k_to_pix = np.zeros((n, 3, 3))
+        k_to_pix[:, 0, 0] = k_to_pix[:, 1, 1] = 1.0 / gres
+        k_to_pix[:, 0, 2] = -gx0 / gres - 0.5
+        k_to_pix[:, 1, 2] = -gy0 / gres - 0.5
+        k_to_pix[:, 2, 2] = 1.0
+        m = k_to_pix @ f_to_k @ dst_to_f
+        boxes = _footprints(m, grid[:, 6], grid[:, 7], *window.shape)
+        moves = m[:, :2, :].copy()
+        moves[:, :, 2] += m[:, :2, 0] * boxes[:, 0:1] + m[:, :2, 1] * boxes[:, 1:2]
+        return moves, boxes
 
     def render_maps(
         self, map_ids: Iterable[int], frame_pose: gtsam.Pose2, window: GridFrame
@@ -259,21 +293,32 @@ class Atlas:
         return self.render(placed, frame_pose, window)
 
 
-def _footprint(
-    m: np.ndarray, shape: tuple[int, ...], rows: int, cols: int
-) -> tuple[int, int, int, int]:
-    """``(c0, r0, c1, r1)``: the window's pixels (columns ``c0:c1``, rows ``r0:r1``) that a
-    grid of ``shape`` (rows, cols) may cover, where ``m`` (3, 3) maps a window pixel to a
-    grid pixel; the grid's outer cell edges mapped back, a pixel of margin for rounding,
-    clipped to the window ``rows`` x ``cols`` (empty when the grid lies outside it)."""
-    (a, b, c), (d, e, f) = m[0].tolist(), m[1].tolist()
+def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """SE(2) compositions ``a * b`` of rows ``(x, y, theta)`` (broadcast: (n, 3) or (1, 3))."""
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    x = a[:, 0] + c * b[:, 0] - s * b[:, 1]
+    y = a[:, 1] + s * b[:, 0] + c * b[:, 1]
+    return np.stack([x, y, a[:, 2] + b[:, 2]], axis=1)
+
+
+def _footprints(
+    m: np.ndarray, grid_rows: np.ndarray, grid_cols: np.ndarray, rows: int, cols: int
+) -> np.ndarray:
+    """int (n, 4) ``(c0, r0, c1, r1)``: the window's pixels (columns ``c0:c1``, rows
+    ``r0:r1``) that each grid (``grid_rows`` x ``grid_cols``) may cover, where ``m`` (n, 3, 3)
+    maps a window pixel to a grid pixel; the grid's outer cell edges mapped back, a pixel of
+    margin for rounding, clipped to the window ``rows`` x ``cols`` (empty when the grid lies
+    outside it)."""
+    a, b, c = m[:, 0, 0:1], m[:, 0, 1:2], m[:, 0, 2:3]
+    d, e, f = m[:, 1, 0:1], m[:, 1, 1:2], m[:, 1, 2:3]
     det = a * e - b * d
-    h, w = shape[0], shape[1]
-    xs, ys = [], []
-    for u in (-0.5, w - 0.5):
-        for v in (-0.5, h - 0.5):
-            xs.append((e * (u - c) - b * (v - f)) / det)
-            ys.append((a * (v - f) - d * (u - c)) / det)
-    c0, r0 = max(math.floor(min(xs)) - 1, 0), max(math.floor(min(ys)) - 1, 0)
-    c1, r1 = min(math.ceil(max(xs)) + 2, cols), min(math.ceil(max(ys)) + 2, rows)
-    return c0, r0, c1, r1
+    u = np.stack([-0.5 + 0 * grid_cols, grid_cols - 0.5], axis=1)[:, [0, 0, 1, 1]]
+    v = np.stack([-0.5 + 0 * grid_rows, grid_rows - 0.5], axis=1)[:, [0, 1, 0, 1]]
+    xs = (e * (u - c) - b * (v - f)) / det
+    ys = (a * (v - f) - d * (u - c)) / det
+    out = np.empty((len(m), 4), dtype=np.int64)
+    out[:, 0] = np.maximum(np.floor(xs.min(axis=1)) - 1, 0)
+    out[:, 1] = np.maximum(np.floor(ys.min(axis=1)) - 1, 0)
+    out[:, 2] = np.minimum(np.ceil(xs.max(axis=1)) + 2, cols)
+    out[:, 3] = np.minimum(np.ceil(ys.max(axis=1)) + 2, rows)
+    return out
