@@ -417,17 +417,22 @@ class LocalTreeStrategy(Strategy):
         """
         mask = np.zeros(frame.shape, dtype=np.uint8)
         to_grid = self._grid_frame(node).inverse()
+        placed = []
         for k in self._nearby_members(node, maps):
-            t = to_grid.compose(self.node_estimate(k))
-            for c in self.tree.nodes[k].children:
-                child = self.tree.nodes[c]
-                if child.frontier_xy is None or child.state is NodeState.VISITED:
-                    continue
-                if child.state is NodeState.RETIRED and child.retired_reason in _UNREACHABLE:
-                    continue
-                rc = frame.xy_to_cell(transform_xy(t, child.frontier_xy))
-                rc = rc[frame.contains(rc)]
-                mask[rc[:, 0], rc[:, 1]] = 1
+            fronts = [
+                child.frontier_xy
+                for child in map(self.tree.nodes.__getitem__, self.tree.nodes[k].children)
+                if child.frontier_xy is not None
+                and child.state is not NodeState.VISITED
+                and not (child.state is NodeState.RETIRED and child.retired_reason in _UNREACHABLE)
+            ]
+            if fronts:  # one transform per member, for all its children's frontiers
+                t = to_grid.compose(self.node_estimate(k))
+                placed.append(transform_xy(t, np.concatenate(fronts)))
+        if placed:
+            rc = frame.xy_to_cell(np.concatenate(placed))
+            rc = rc[frame.contains(rc)]
+            mask[rc[:, 0], rc[:, 1]] = 1
         r = max(1, math.ceil(_OVERLAP_M / frame.resolution - 1e-9))
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         return cv2.dilate(mask, kernel).view(bool)
