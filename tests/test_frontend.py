@@ -106,6 +106,24 @@ def test_laser_odometry_beats_biased_wheel_odometry(seed: int) -> None:
     assert np.all(np.linalg.eigvalsh(cov) > 0.0)
 
 
+def test_laser_leg_from_a_prepared_departure_scan_is_the_same() -> None:
+    # The departure scan prepared once (a node's, kept for its registrations) gives the leg
+    # bit for bit what preparing it within the leg does.
+    _, odo, scans, _ = _leg(0)
+    fe = _frontend()
+    total, trail = gtsam.Pose2(), []
+    for k, step in enumerate(odo[:-1]):
+        total = total.compose(step)
+        trail.append((total, scans[k + 1]))
+    wheel = total.compose(odo[-1])
+    plain, cov = fe.laser_leg(scans[0], trail, wheel, scans[-1])
+    kept, cov_kept = fe.laser_leg(scans[0], trail, wheel, scans[-1], prepare(scans[0].points()))
+    assert plain.equals(kept, 0.0) and np.array_equal(cov, cov_kept)
+    # ... and is what the leg's first pair registers against (another scan's changes it).
+    other, _ = fe.laser_leg(scans[0], trail, wheel, scans[-1], prepare(scans[2].points()))
+    assert not plain.equals(other, 1e-6)
+
+
 def test_leg_without_a_trail_is_wheel_odometry() -> None:
     fe = _frontend()
     g = PoseGraph(SlamConfig())

@@ -128,6 +128,7 @@ class FrontEnd:
         last_scan: Scan | None = None,
         trail: Sequence[tuple[gtsam.Pose2, Scan]] = (),
         scan: Scan | None = None,
+        last_ref: ReferenceScan | None = None,
     ) -> None:
         """The odometry factor ``key - 1 -> key`` of the leg that ended at arrival ``key``.
 
@@ -139,14 +140,15 @@ class FrontEnd:
         cannot register, or whose registration fails the chi-square gate against the wheel
         odometry with its covariance times ``slam.trail_gate_inflation``, keeps its wheel
         odometry and the motion model's covariance; one that passes is fused with it),
-        composed with its covariance propagated.
+        composed with its covariance propagated. ``last_ref``: ``last_scan`` already prepared
+        for ICP (:func:`~explore_slam.slam.icp.prepare`), if the caller keeps it.
         """
         motion = self.motion
         if last_scan is None or scan is None or not trail:
             cov = leg_covariance(departure, waypoints, motion)
             graph.add_odometry(key - 1, key, odometry, distance_m, cov)
             return
-        total, cov = self.laser_leg(last_scan, trail, odometry, scan)
+        total, cov = self.laser_leg(last_scan, trail, odometry, scan, last_ref)
         s = self.slam
         # The laser leg is floored like a registration, or like the wheel odometry where that
         # is tighter (exact under ``noise: off``).
@@ -162,18 +164,23 @@ class FrontEnd:
         trail: Sequence[tuple[gtsam.Pose2, Scan]],
         odometry: gtsam.Pose2,
         scan: Scan,
+        last_ref: ReferenceScan | None = None,
     ) -> tuple[gtsam.Pose2, np.ndarray]:
-        """The leg's relative pose and covariance (3, 3) by laser odometry (:meth:`add_leg`)."""
+        """The leg's relative pose and covariance (3, 3) by laser odometry (:meth:`add_leg`;
+        ``last_ref``: ``last_scan`` prepared for ICP, or None)."""
         s = self.slam
         chain = [(gtsam.Pose2(), last_scan), *trail, (odometry, scan)]
         points = [c[1].points() for c in chain]
+        refs: list[np.ndarray | ReferenceScan] = list(points)
+        if last_ref is not None:
+            refs[0] = last_ref
         total = gtsam.Pose2()
         cov = np.zeros((3, 3))
         for i, ((o1, _), (o2, _)) in enumerate(itertools.pairwise(chain)):
             guess = o1.between(o2)
             step = guess
             q = leg_covariance(gtsam.Pose2(), np.array([[guess.x(), guess.y()]]), self.motion)
-            found = self.register(points[i + 1], points[i], guess)
+            found = self.register(points[i + 1], refs[i], guess)
             if found is not None:
                 pose, c_icp = found
                 if within_gate(guess, q * s.trail_gate_inflation, pose, c_icp, s):

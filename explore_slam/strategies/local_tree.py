@@ -284,7 +284,18 @@ class LocalTreeStrategy(Strategy):
         pending: Decision,
     ) -> None:
         """The odometry factor of the leg that ended at arrival ``key``
-        (:meth:`FrontEnd.add_leg`: laser odometry along the trail, else wheel odometry)."""
+        (:meth:`FrontEnd.add_leg`: laser odometry along the trail, else wheel odometry).
+        A leg that set off from a node's first visit starts from that node's scan, prepared
+        for ICP once for this and for the node's registrations (:meth:`_ref`)."""
+        departed = self.current
+        last_ref = None
+        if (
+            self.wants_trail
+            and departed is not None
+            and self._last_scan is not None
+            and self._scans.get(departed) is self._last_scan
+        ):
+            last_ref = self._ref(departed)
         self.frontend.add_leg(
             self.graph,
             key,
@@ -295,6 +306,7 @@ class LocalTreeStrategy(Strategy):
             self._last_scan if self.wants_trail else None,
             trail,
             scan,
+            last_ref,
         )
 
     # ---------------------------------------------------------- new nodes
