@@ -312,8 +312,9 @@ def _footprints(
     a, b, c = m[:, 0, 0:1], m[:, 0, 1:2], m[:, 0, 2:3]
     d, e, f = m[:, 1, 0:1], m[:, 1, 1:2], m[:, 1, 2:3]
     det = a * e - b * d
-    u = np.stack([-0.5 + 0 * grid_cols, grid_cols - 0.5], axis=1)[:, [0, 0, 1, 1]]
-    v = np.stack([-0.5 + 0 * grid_rows, grid_rows - 0.5], axis=1)[:, [0, 1, 0, 1]]
+    # The four corners (u, v) of each grid: its outer cell edges, in its pixels.
+    u = np.stack([np.full_like(grid_cols, -0.5), grid_cols - 0.5], axis=1)[:, [0, 0, 1, 1]]
+    v = np.stack([np.full_like(grid_rows, -0.5), grid_rows - 0.5], axis=1)[:, [0, 1, 0, 1]]
     xs = (e * (u - c) - b * (v - f)) / det
     ys = (a * (v - f) - d * (u - c)) / det
     out = np.empty((len(m), 4), dtype=np.int64)
