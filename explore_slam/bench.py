@@ -187,54 +187,90 @@ def scaling_config(case: ScalingCase) -> Any:
     )
 
 
-def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
-    """Run one case (in a worker process) and return its record for ``bench.json``.
+def case_runs(
+    case: ScalingCase,
+    queue: Any = None,
+    until_s: float = 0.0,
+    n_steps: int | None = None,
+    max_runs: int = MAX_CASE_RUNS,
+) -> dict[str, Any]:
+    """One share of a case's runs, in this (worker) process: run it, and again (the same
+    seed: the same steps) until the runs add up to ``until_s`` seconds, at most ``max_runs``
+    of them.
 
-    Keys: ``scale``, ``planner``, ``seed``, ``world``, ``status``, ``reason``, ``n_steps``,
-    ``n_nodes``, ``coverage``, ``cells`` (world rows x cols), ``decision_time_s``
-    (min/max/mean/median/p95) and its parts ``slam_time_s``, ``map_time_s``,
-    ``planning_time_s``, ``quarter_ratio``, ``wall_time_s`` (of the first run),
-    ``case_runs``, ``peak_rss_mb`` (the worker process's peak resident memory after the runs;
-    ``peak_rss_before_run_mb`` before them), ``decision_times_s``.
-
-    With ``case.min_time_s`` the case runs again until its runs add up to that long (at most
-    :data:`MAX_CASE_RUNS`): a run repeats its steps exactly (one seed), so each step's time
-    is its median over the runs, and a short run's figures rest on more than one pass
-    through a shared machine's load.
+    ``n_steps``: the steps of the case's runs in an earlier share, which these must take too
+    (None for the first share, whose first run reports progress on ``queue``). Returns
+    ``world`` (its name), ``cells`` (its rows x cols), ``first`` (the first run's result
+    dict), ``wall_time_s`` (of that run), ``runs`` (each run's step times,
+    :func:`_step_times`), ``spent_s``, ``diverged`` (a run took other steps: it is dropped
+    and the case runs no more), ``peak_rss_mb`` (this process's peak resident memory after
+    the runs) and ``peak_rss_before_run_mb``.
     """
     from explore_slam.experiment import run
-    from explore_slam.metrics import quarter_ratio, time_stats
-    from explore_slam.strategies.base import PARTS
     from explore_slam.worldgen import campus
 
     warm_up()
     cfg = scaling_config(case)
     world = campus(case.scale, 0)
     rss_before = _peak_rss_mb()
-    t0 = time.perf_counter()
-    observers = [_QueueObserver(case, queue)] if queue is not None else []
-    first = run(cfg, observers=observers, world=world)  # type: ignore[arg-type]
-    wall = time.perf_counter() - t0
-    res = first.result
-    per_run = [_step_times(first.outcome)]
-    spent = wall
-    while spent < case.min_time_s and len(per_run) < MAX_CASE_RUNS:
-        t1 = time.perf_counter()
-        again = run(cfg, world=world)
-        spent += time.perf_counter() - t1
-        if again.result["n_steps"] != res["n_steps"]:  # not the same steps: not comparable
+    observers = [_QueueObserver(case, queue)] if queue is not None and n_steps is None else []
+    runs: list[dict[str, list[float]]] = []
+    first: dict[str, Any] | None = None
+    wall = spent = 0.0
+    diverged = False
+    while not runs or (spent < until_s and len(runs) < max_runs):
+        t0 = time.perf_counter()
+        res = run(cfg, observers=observers if not runs else [], world=world)  # type: ignore[arg-type]
+        dt = time.perf_counter() - t0
+        if first is None:
+            first, wall = res.result, dt
+            n_steps = res.result["n_steps"] if n_steps is None else n_steps
+        spent += dt
+        if res.result["n_steps"] != n_steps:  # not the same steps: not comparable
             log.warning("campus x%d %s: a rerun took other steps", case.scale, case.planner)
+            diverged = True
             break
-        per_run.append(_step_times(again.outcome))
+        runs.append(_step_times(res.outcome))
+    return {
+        "world": world.name,
+        "cells": list(world.occupied.shape),
+        "first": first,
+        "wall_time_s": wall,
+        "runs": runs,
+        "spent_s": spent,
+        "diverged": diverged,
+        "peak_rss_mb": _peak_rss_mb(),
+        "peak_rss_before_run_mb": rss_before,
+    }
+
+
+def scaling_record(case: ScalingCase, shares: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The ``bench.json`` record of a case from its shares of runs (:func:`case_runs`, the
+    first share first).
+
+    Keys: ``scale``, ``planner``, ``seed``, ``world``, ``status``, ``reason``, ``n_steps``,
+    ``n_nodes``, ``coverage`` (of the first run), ``cells`` (world rows x cols),
+    ``decision_time_s`` (min/max/mean/median/p95) and its parts ``slam_time_s``,
+    ``map_time_s``, ``planning_time_s``, ``quarter_ratio``, ``wall_time_s`` (of the first
+    run), ``case_runs``, ``peak_rss_mb`` (the largest of the shares' processes' peak resident
+    memory; ``peak_rss_before_run_mb`` before the first run), ``decision_times_s``. Each
+    step's time, in total and per part, is its median over every run of every share.
+    """
+    from explore_slam.metrics import quarter_ratio, time_stats
+    from explore_slam.strategies.base import PARTS
+
+    res = shares[0]["first"]
+    per_run = [r for sh in shares for r in sh["runs"]]
     # (runs, steps) per part: the median over the runs, step by step.
     medians = {k: np.median([r[k] for r in per_run], axis=0) for k in per_run[0]}
     times = [float(t) for t in medians["decision"]]
+    peaks = [sh["peak_rss_mb"] for sh in shares if sh["peak_rss_mb"] is not None]
     return {
         "scale": case.scale,
         "planner": case.planner,
         "seed": case.seed,
-        "world": world.name,
-        "cells": list(world.occupied.shape),
+        "world": shares[0]["world"],
+        "cells": shares[0]["cells"],
         "status": res["status"],
         "reason": res["reason"],
         "n_steps": res["n_steps"],
@@ -243,12 +279,21 @@ def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
         "decision_time_s": time_stats(times),
         **{f"{p}_time_s": time_stats([float(t) for t in medians[p]]) for p in PARTS},
         "quarter_ratio": quarter_ratio(times),
-        "wall_time_s": wall,
+        "wall_time_s": shares[0]["wall_time_s"],
         "case_runs": len(per_run),
-        "peak_rss_mb": _peak_rss_mb(),
-        "peak_rss_before_run_mb": rss_before,
+        "peak_rss_mb": max(peaks) if peaks else None,
+        "peak_rss_before_run_mb": shares[0]["peak_rss_before_run_mb"],
         "decision_times_s": times,
     }
+
+
+def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
+    """Run one case in this process, again until its runs add up to ``case.min_time_s``
+    seconds (at most :data:`MAX_CASE_RUNS`), and return its record for ``bench.json``
+    (:func:`scaling_record`). A run repeats its steps exactly (one seed), so each step's
+    time is its median over the runs, and a short run's figures rest on more than one pass
+    through a shared machine's load."""
+    return scaling_record(case, [case_runs(case, queue, case.min_time_s)])
 
 
 def _step_times(outcome: Any) -> dict[str, list[float]]:
@@ -295,14 +340,22 @@ def scaling_benchmark(
     on_progress: Callable[[str, Any], None] | None = None,
     min_case_s: float = MIN_CASE_S,
 ) -> list[dict[str, Any]]:
-    """Run every (size, planner) on ``campus:x<size>`` in ``jobs`` processes (largest first,
-    so the longest run starts at once; one at a time by default, since a run timed beside
-    another runs under its load) and return the records of :func:`run_scaling_case`
-    with ``median_ratio`` (see :func:`add_median_ratios`). Each case runs again until its
-    runs add up to ``min_case_s`` seconds (at most :data:`MAX_CASE_RUNS` runs).
+    """Run every (size, planner) on ``campus:x<size>`` and return the records of
+    :func:`scaling_record` with ``median_ratio`` (see :func:`add_median_ratios`).
+
+    Each case runs again until its runs add up to ``min_case_s`` seconds (at most
+    :data:`MAX_CASE_RUNS` runs), in two shares, each in a fresh worker process: the first
+    (up to half the time and half the runs) in a first pass over every case, the rest in a
+    second pass once every case has had its first. One at a time (``jobs`` 1, the default: a
+    run beside another is timed under its load) the first pass goes smallest first, so a small
+    case's runs lie on both sides of the large cases' and a ratio between sizes does not rest
+    on one stretch of a shared machine's load; with more ``jobs`` it goes largest first, so
+    the longest run starts at once.
 
     ``on_progress(kind, payload)`` gets ``("step", (scale, planner, step, n_nodes))`` every
-    few steps of a run and ``("done", record)`` when one ends; it is called in this process.
+    few steps of a case's first run, ``("share", (scale, planner, runs))`` when a first share
+    ends and more runs follow in the second pass, and ``("done", record)`` when a case is
+    complete; it is called in this process.
     """
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
@@ -321,27 +374,61 @@ def scaling_benchmark(
         raise ConfigError(f"--case-s must be at least 0, got {min_case_s}")
     cases = [
         ScalingCase(s, p, seed, tuple(overrides), float(min_case_s))
-        for s in sorted(set(sizes), reverse=True)
-        for p in planners
+        for s in sorted(set(sizes), reverse=jobs > 1)
+        for p in dict.fromkeys(planners)
     ]
     scaling_config(cases[0])  # a bad --set fails here, before any process starts
     notify = on_progress or (lambda kind, payload: None)
-    records: list[dict[str, Any]] = []
+    shares: dict[ScalingCase, list[dict[str, Any]]] = {c: [] for c in cases}
+    records: dict[ScalingCase, dict[str, Any]] = {}
+    first_runs = (MAX_CASE_RUNS + 1) // 2
     ctx = mp_context("explore_slam.bench")
     with ctx.Manager() as manager:
         queue = manager.Queue()
-        # One fresh worker per case, so each case's peak memory is its own.
+        # One fresh worker per share, so each share's peak memory is its own.
         with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
-            pending = {pool.submit(run_scaling_case, c, queue) for c in cases}
-            while pending:
-                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                while not queue.empty():
-                    notify("step", queue.get())
-                for f in done:
-                    rec = f.result()
-                    records.append(rec)
-                    notify("done", rec)
-    return add_median_ratios(records)
+
+            def drain(pending: dict[Any, ScalingCase]) -> None:
+                while pending:
+                    done, _ = wait(set(pending), timeout=0.5, return_when=FIRST_COMPLETED)
+                    while not queue.empty():
+                        notify("step", queue.get())
+                    for f in done:
+                        case = pending.pop(f)
+                        shares[case].append(f.result())
+                        if _more_runs(case, shares[case]):
+                            runs = sum(len(sh["runs"]) for sh in shares[case])
+                            notify("share", (case.scale, case.planner, runs))
+                        else:
+                            records[case] = scaling_record(case, shares[case])
+                            notify("done", records[case])
+
+            drain(
+                {
+                    pool.submit(case_runs, c, queue, c.min_time_s / 2, None, first_runs): c
+                    for c in cases
+                }
+            )
+            second = {}
+            for c in cases:
+                if _more_runs(c, shares[c]):
+                    sh = shares[c][0]
+                    n_steps = sh["first"]["n_steps"]
+                    rest = (c.min_time_s - sh["spent_s"], n_steps, MAX_CASE_RUNS - len(sh["runs"]))
+                    second[pool.submit(case_runs, c, None, *rest)] = c
+            drain(second)
+    return add_median_ratios([records[c] for c in cases])
+
+
+def _more_runs(case: ScalingCase, shares: list[dict[str, Any]]) -> bool:
+    """Whether a case that has had only its first share still needs runs (its runs add up to
+    less than ``case.min_time_s``, fewer than :data:`MAX_CASE_RUNS`, none took other steps)."""
+    if len(shares) != 1:
+        return False
+    sh = shares[0]
+    return (
+        not sh["diverged"] and sh["spent_s"] < case.min_time_s and len(sh["runs"]) < MAX_CASE_RUNS
+    )
 
 
 def logging_overhead(

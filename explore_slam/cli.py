@@ -667,7 +667,7 @@ def _bench_scaling(
     ) as progress:
         tasks = {
             (s, p): progress.add_task(f"campus x{s} {p}", info="waiting")
-            for s in sorted(sizes, reverse=True)
+            for s in sorted(set(sizes), reverse=jobs > 1)
             for p in planners
         }
 
@@ -679,6 +679,12 @@ def _bench_scaling(
                 progress.update(tasks[(s, p)], info=f"step {step}, nodes {nodes}")
                 if plain and step % 100 == 1 and step > 1:
                     console.print(f"campus x{s} {p}: step {step}, nodes {nodes}")
+            elif kind == "share":
+                s, p, runs = payload
+                info = f"{runs} runs; the rest after the other cases"
+                if plain:
+                    console.print(f"campus x{s} {p}: {info}")
+                progress.update(tasks[(s, p)], info=info)
             else:
                 r = payload
                 if plain:

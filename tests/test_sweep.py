@@ -398,6 +398,37 @@ def test_a_short_case_runs_again_and_each_step_is_its_median(
         scaling_benchmark([1], ["sf"], min_case_s=-1.0)
 
 
+def test_bench_runs_a_short_case_on_both_sides_of_the_others(tmp_path: Path) -> None:
+    # One at a time, every case has its first share of runs (at most half of them) before
+    # any case has the rest, so a small case's runs lie on both sides of the others'; the
+    # record holds every run of both shares, and the table and bench.json say so.
+    from explore_slam.bench import MAX_CASE_RUNS
+
+    out = tmp_path / "bench.json"
+    cmd = [*CLI, "bench", "--sizes", "1", "--planners", "sf,dfs", "--case-s", "1e6"]
+    cmd += ["--repeats", "5", "--out", str(out)]
+    p = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    first = (MAX_CASE_RUNS + 1) // 2
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("campus x1 ")]
+    shares = [
+        f"campus x1 {pl}: {first} runs; the rest after the other cases" for pl in ("sf", "dfs")
+    ]
+    assert lines[:2] == shares, lines
+    assert [ln.split(":")[0] for ln in lines[2:]] == ["campus x1 sf", "campus x1 dfs"]
+    assert all(f"({MAX_CASE_RUNS} runs)" in ln for ln in lines[2:]), lines
+    doc = json.loads(out.read_text())
+    recs = doc["scaling"]["runs"]
+    assert [(r["planner"], r["case_runs"]) for r in recs] == [
+        ("dfs", MAX_CASE_RUNS),
+        ("sf", MAX_CASE_RUNS),
+    ]
+    for r in recs:
+        assert len(r["decision_times_s"]) == r["n_steps"] > 0
+        assert r["median_ratio"] == pytest.approx(1.0)
+        assert r["peak_rss_mb"] >= r["peak_rss_before_run_mb"] > 0
+
+
 # ------------------------------------------------------------- folders of worlds
 def _tiny_copy(folder: Path, name: str) -> Path:
     """The shipped tiny world as ``folder/name.yaml`` (its image beside it)."""
