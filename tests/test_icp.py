@@ -222,3 +222,69 @@ def test_line_normals_match_a_brute_force_reference() -> None:
         both = ok & want_ok
         np.testing.assert_allclose(normals[both], want[both], atol=1e-6)
         np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0)
+
+
+def _iterate_args(data: np.lib.npyio.NpzFile, n: int) -> tuple:
+    """The compiled iterations' arguments for case ``n`` of ``icp_cycles.npz``, as
+    :func:`register` makes them (fresh pose, normal equations and stats)."""
+    pts = np.ascontiguousarray(data[f"points{n}"])
+    prepared = prepare(data[f"reference{n}"])
+    max_distance, range_sigma = data[f"args{n}"]
+    floor = icp.MIN_PAIRING_SIGMAS * max(float(range_sigma), 1e-3)
+    x = np.array(data[f"guess{n}"], dtype=float)
+    return (
+        pts,
+        prepared.points,
+        prepared.normals,
+        prepared.has_normal,
+        icp._index_args(prepared.index),
+        x,
+        max(float(max_distance), floor),
+        floor,
+        np.zeros((3, 3)),
+        np.zeros(3),
+    )
+
+
+@pytest.mark.parametrize("n", [0, 1])
+def test_a_cycle_of_pairings_is_skipped_bit_for_bit(n: int) -> None:
+    """Two laser-odometry registrations of a corridor run whose pairings flip back and forth
+    at the floor distance until the last iteration (one ends settled, one not): the outcome
+    read from the cycle is bit for bit the one of iterating on, and the cycle is found (the
+    line that returns from it runs in the kernel's Python form)."""
+    from pathlib import Path
+
+    data = np.load(Path(__file__).parent / "data" / "icp_cycles.npz")
+    outcomes = []
+    for skip in (True, False):
+        args = _iterate_args(data, n)
+        status, converged = icp._iterate(*args, skip)
+        outcomes.append(
+            (status, converged, args[5].tobytes(), args[8].tobytes(), args[9].tobytes())
+        )
+    assert outcomes[0] == outcomes[1]
+    assert outcomes[0][0] == icp._OK and outcomes[0][1] == (n == 0)
+
+    import inspect
+    import sys
+
+    kernel = icp._iterate.py_func
+    source, first = inspect.getsourcelines(kernel)
+    target = first + next(i for i, ln in enumerate(source) if "seen_step[last] <" in ln)
+    hit: list[int] = []
+
+    def tracer(frame, event, arg):  # type: ignore[no-untyped-def]
+        if frame.f_code is kernel.__code__:
+            if event == "line" and frame.f_lineno == target:
+                hit.append(target)
+            return tracer
+        return None
+
+    args = _iterate_args(data, n)
+    sys.settrace(tracer)
+    try:
+        plain = kernel(*args, True)
+    finally:
+        sys.settrace(None)
+    assert hit, "the cycle was not found"
+    assert (plain[0], plain[1], args[5].tobytes()) == outcomes[0][:3]

@@ -419,6 +419,7 @@ def _iterate(
     floor: float,
     jtj: np.ndarray,
     stats: np.ndarray,
+    skip_cycles: bool = True,
 ) -> tuple[int, bool]:
     """Gauss-Newton with Huber weights from the pose ``x`` (3,) (updated in place).
 
@@ -427,7 +428,13 @@ def _iterate(
     point has a normal and the sensor stands on the side of the surface the reference saw;
     the distance then shrinks by 0.7 down to ``floor``. Fills ``jtj`` (3, 3, weighted normal
     equations) and ``stats`` (sum of w r^2, sum of r^2, pairs) of the last iteration; returns
-    ``(outcome, converged)``."""
+    ``(outcome, converged)``.
+
+    Once the distance is at ``floor`` an iteration is a function of the pose alone, so a pose
+    met again exactly (pairings that flip back and forth) starts a cycle that repeats until
+    :data:`MAX_ITERATIONS` without stopping: the outcome is then read from the cycle's
+    iteration that would have been the last, bit for bit what iterating on would give
+    (``skip_cycles`` false: iterated on)."""
     n = pts.shape[0]
     best_i = np.empty(1, dtype=np.int64)
     best_d2 = np.empty(1)
@@ -435,7 +442,27 @@ def _iterate(
     g = np.empty(3)
     dx = np.zeros(3)
     converged = False
-    for _ in range(MAX_ITERATIONS):
+    # Each iteration at the floor distance: its starting pose, normal equations, stats, step.
+    seen_x = np.empty((MAX_ITERATIONS, 3))
+    seen_jtj = np.empty((MAX_ITERATIONS, 3, 3))
+    seen_stats = np.empty((MAX_ITERATIONS, 3))
+    seen_step = np.empty(MAX_ITERATIONS)
+    n_seen = 0
+    for it in range(MAX_ITERATIONS):
+        at_floor = skip_cycles and gate <= floor
+        if at_floor:
+            for k in range(n_seen):
+                if seen_x[k, 0] == x[0] and seen_x[k, 1] == x[1] and seen_x[k, 2] == x[2]:
+                    # The iterations recorded as k .. n_seen - 1 repeat from here on (this
+                    # one is k again); the last of MAX_ITERATIONS would be recorded ``last``,
+                    # and the pose it leaves is the next one's start.
+                    last = k + (MAX_ITERATIONS - 1 - it) % (n_seen - k)
+                    for i in range(3):
+                        x[i] = seen_x[last + 1, i] if last + 1 < n_seen else seen_x[k, i]
+                        stats[i] = seen_stats[last, i]
+                        for j in range(3):
+                            jtj[i, j] = seen_jtj[last, i, j]
+                    return _OK, seen_step[last] < SETTLED_STEP
         c, s = math.cos(x[2]), math.sin(x[2])
         for i in range(3):
             g[i] = 0.0
@@ -487,10 +514,18 @@ def _iterate(
             g[i] = -g[i]
         if not _solve3(a, g, dx):
             return _SINGULAR, False
+        step = max(abs(dx[0]), abs(dx[1]), abs(dx[2]))
+        if at_floor:
+            for i in range(3):
+                seen_x[n_seen, i] = x[i]
+                seen_stats[n_seen, i] = stats[i]
+                for j in range(3):
+                    seen_jtj[n_seen, i, j] = jtj[i, j]
+            seen_step[n_seen] = step
+            n_seen += 1
         for i in range(3):
             x[i] += dx[i]
         gate = max(floor, 0.7 * gate)
-        step = max(abs(dx[0]), abs(dx[1]), abs(dx[2]))
         if gate <= floor and step < CONVERGED_STEP:
             return _OK, True
         # Out of iterations: converged if it has settled (pairings that flip back and forth
