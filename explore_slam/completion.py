@@ -145,7 +145,7 @@ def _between_centres(
     occupied = (tri == OCCUPIED).view(np.uint8)
     need_centre = robot_radius_m / resolution + 0.5 - 1e-6
     need_mid = (robot_radius_m + margin_m) / resolution + 0.5 - 1e-6
-    centre = _nothing_within(occupied, need_centre, 0.0, 0.0)
+    centre = clear_of((tri != OCCUPIED).astype(np.uint8), need_centre)
     mid = np.zeros(occupied.shape, dtype=bool)
     across = _nothing_within(occupied, need_mid, 0.0, 0.5)[:, :-1]  # (i, j) to (i, j + 1)
     mid[:, :-1] |= across

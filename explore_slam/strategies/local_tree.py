@@ -899,7 +899,13 @@ class LocalTreeStrategy(Strategy):
         and its paths then come from one render. Rendered alone otherwise (a window smaller
         than a local map and its margin). The cut is cell for cell the render of ``frame``:
         both lie on the estimate frame's lattice and every cell is resampled on its own."""
-        window = self._window_render(frame_pose, center, maps)
+        return self._cut(self._window_render(frame_pose, center, maps), frame_pose, maps, frame)
+
+    def _cut(
+        self, window: OccupancyGrid, frame_pose: gtsam.Pose2, maps: set[int], frame: GridFrame
+    ) -> OccupancyGrid:
+        """``frame`` cut out of ``window`` (the merged ``maps`` rendered in the frame
+        ``frame_pose``), or rendered alone where ``window`` does not cover it."""
         try:
             dr, dc = lattice_offset(frame, window.frame)
         except ValueError:
@@ -983,7 +989,7 @@ class LocalTreeStrategy(Strategy):
         )
         cache = self._window_cache
         if cache is not None and cache[0] == self._window_key(frame_pose, center, maps):
-            merged = self._merged_around(frame_pose, center, maps, part)
+            merged = self._cut(cache[1], frame_pose, maps, part)
         else:
             merged = self.atlas.render_maps(maps, frame_pose, part)
         roi = (r0 - s0, r1 - s0, c0 - t0, c1 - t0)
