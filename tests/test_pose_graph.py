@@ -118,6 +118,25 @@ def test_batch_and_isam2_agree() -> None:
     np.testing.assert_allclose(batch.covariance(48), isam.covariance(48), rtol=1e-2, atol=1e-5)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_isam2_follows_a_long_loop_to_the_batch_answer(seed: int) -> None:
+    """A loop closed after 12 laps (193 poses) bends the whole chain by metres. ISAM2 looks
+    for variables to relinearise only below the cliques that moved; it must still
+    relinearise every pose the loop moved, and reach the batch answer (without
+    relinearisation it stays 8-19 cm away)."""
+    truth = square_path(laps=12)
+    legs = noisy_legs(truth, np.random.default_rng(seed), sxy=0.05, sth=0.03)
+    n = len(truth) - 1
+    loops = [(i, n - 16 + i, truth[i].between(truth[n - 16 + i])) for i in range(0, 16, 4)]
+    batch = build(_cfg(optimizer="batch"), legs, loops)
+    isam = build(_cfg(optimizer="isam2"), legs, loops)
+    dead = build(_cfg(optimizer="batch"), legs, [])
+    assert max(pose_error(batch.pose(k), dead.pose(k)) for k in range(n + 1)) > 1.0
+    for k in batch.keys():
+        d = gtsam.Pose2.Logmap(batch.pose(k).between(isam.pose(k)))
+        assert np.max(np.abs(d)) < 2e-3, k
+
+
 def test_wrong_loop_closure_is_downweighted_by_huber() -> None:
     truth = square_path(laps=3)
     rng = np.random.default_rng(11)
