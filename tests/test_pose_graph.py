@@ -120,9 +120,8 @@ def test_batch_and_isam2_agree() -> None:
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_isam2_follows_a_long_loop_to_the_batch_answer(seed: int) -> None:
-    """A loop closed after 12 laps (193 poses) bends the whole chain by metres. ISAM2 looks
-    for variables to relinearise only below the cliques that moved; it must still
-    relinearise every pose the loop moved, and reach the batch answer (without
+    """A loop closed after 12 laps (193 poses) bends the whole chain by metres: ISAM2 must
+    relinearise every pose the loop moved and reach the batch answer (without
     relinearisation it stays 8-19 cm away)."""
     truth = square_path(laps=12)
     legs = noisy_legs(truth, np.random.default_rng(seed), sxy=0.05, sth=0.03)

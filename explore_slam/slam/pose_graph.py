@@ -144,10 +144,6 @@ class PoseGraph:
             params = gtsam.ISAM2Params()
             params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
             params.relinearizeSkip = 1
-            # Look for variables to relinearise from the root down, only below the cliques
-            # whose variables moved past the threshold: a step's update then costs what it
-            # changes, not a sweep over every variable of the graph.
-            params.enablePartialRelinearizationCheck = True
             self._isam = gtsam.ISAM2(params)
 
     # ------------------------------------------------------------------ factors
