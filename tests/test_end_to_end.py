@@ -1,8 +1,9 @@
 """End-to-end exploration runs: status, coverage and map accuracy on the shipped worlds.
 
-CI runs `tiny` from every start, `corridor` and `hall` from two starts each and `corridors`
-(the paper's environment 2) from one; the full matrices (every shipped world, every start,
-every planner, both cross-check modes, with and without noise) are marked slow.
+CI runs `tiny` from every start, `corridor` and `hall` from two starts each, `corridors`
+(the paper's environment 2) from one and the bench's campus worlds at x1 and x4; the full
+matrices (every shipped world, every start, every planner, both cross-check modes, with and
+without noise) and campus x16 are marked slow.
 """
 
 from __future__ import annotations
@@ -260,3 +261,30 @@ def test_decision_time_parts_add_up(planner: str) -> None:
     assert total == pytest.approx(r["decision_time_s"]["mean"], rel=1e-9)
     assert r["map_time_s"]["max"] > 0.0 and r["planning_time_s"]["max"] > 0.0
     assert r["slam_time_s"]["max"] > 0.0
+
+
+# ------------------------------------------------------- the bench's campus worlds
+def _campus_check(scale: int, planner: str) -> None:
+    """The scaling bench's case (:func:`explore_slam.bench.scaling_config`: noise on, budgets
+    scaled with the area) explores its campus to the end: a change that only slows the
+    small worlds' steps can still leave a large world stuck or out of budget."""
+    from explore_slam.bench import ScalingCase, scaling_config
+    from explore_slam.worldgen import campus
+
+    r = run(scaling_config(ScalingCase(scale, planner)), world=campus(scale, 0)).result
+    where = f"{planner} on campus x{scale}"
+    assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
+    assert r["coverage"] >= MIN_COVERAGE, f"{where}: coverage {r['coverage']:.4f}"
+    assert r["remaining_frontier_cells"] == 0, where
+
+
+@pytest.mark.parametrize("planner", ["dfs", "sf"])
+@pytest.mark.parametrize("scale", [1, 4])
+def test_campus_completes(scale: int, planner: str) -> None:
+    _campus_check(scale, planner)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("planner", ["dfs", "sf"])
+def test_campus_x16_completes(planner: str) -> None:
+    _campus_check(16, planner)
