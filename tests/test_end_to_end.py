@@ -271,11 +271,7 @@ def _campus_check(scale: int, planner: str) -> None:
     from explore_slam.bench import ScalingCase, scaling_config
     from explore_slam.worldgen import campus
 
-    r = run(scaling_config(ScalingCase(scale, planner)), world=campus(scale, 0)).result
-    where = f"{planner} on campus x{scale}"
-    assert r["status"] == "complete", f"{where}: {r['status']} ({r['reason']})"
-    assert r["coverage"] >= MIN_COVERAGE, f"{where}: coverage {r['coverage']:.4f}"
-    assert r["remaining_frontier_cells"] == 0, where
+    _check(run(scaling_config(ScalingCase(scale, planner)), world=campus(scale, 0)), None)
 
 
 @pytest.mark.parametrize("planner", ["dfs", "sf"])

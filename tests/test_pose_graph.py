@@ -82,6 +82,13 @@ def max_error(g: PoseGraph, truth: list[gtsam.Pose2]) -> float:
     return max(pose_error(g.pose(k), t) for k, t in enumerate(truth))
 
 
+def _assert_same_estimates(a: PoseGraph, b: PoseGraph, tol: float) -> None:
+    """Every key's estimate in ``a`` and ``b`` within ``tol`` (tangent space: m, rad)."""
+    for k in a.keys():
+        d = gtsam.Pose2.Logmap(a.pose(k).between(b.pose(k)))
+        assert np.max(np.abs(d)) < tol, k
+
+
 @pytest.mark.parametrize("optimizer", ["isam2", "batch"])
 def test_square_loop_converges_to_truth(optimizer: str) -> None:
     truth = square_path(laps=1)  # 17 poses, 16 == 0
@@ -111,9 +118,7 @@ def test_batch_and_isam2_agree() -> None:
     batch = build(_cfg(optimizer="batch"), legs, loops)
     isam = build(_cfg(optimizer="isam2"), legs, loops)
     assert batch.keys() == isam.keys() == list(range(49))
-    for k in batch.keys():
-        d = gtsam.Pose2.Logmap(batch.pose(k).between(isam.pose(k)))
-        assert np.max(np.abs(d)) < 1e-3, k
+    _assert_same_estimates(batch, isam, 1e-3)
     # Marginals agree too.
     np.testing.assert_allclose(batch.covariance(48), isam.covariance(48), rtol=1e-2, atol=1e-5)
 
@@ -131,9 +136,7 @@ def test_isam2_follows_a_long_loop_to_the_batch_answer(seed: int) -> None:
     isam = build(_cfg(optimizer="isam2"), legs, loops)
     dead = build(_cfg(optimizer="batch"), legs, [])
     assert max(pose_error(batch.pose(k), dead.pose(k)) for k in range(n + 1)) > 1.0
-    for k in batch.keys():
-        d = gtsam.Pose2.Logmap(batch.pose(k).between(isam.pose(k)))
-        assert np.max(np.abs(d)) < 2e-3, k
+    _assert_same_estimates(batch, isam, 2e-3)
 
 
 def test_wrong_loop_closure_is_downweighted_by_huber() -> None:
