@@ -230,7 +230,7 @@ def _iterate_args(data: np.lib.npyio.NpzFile, n: int) -> tuple:
     pts = np.ascontiguousarray(data[f"points{n}"])
     prepared = prepare(data[f"reference{n}"])
     max_distance, range_sigma = data[f"args{n}"]
-    floor = icp.MIN_PAIRING_SIGMAS * max(float(range_sigma), 1e-3)
+    gate, floor = icp.pairing_distances(float(max_distance), float(range_sigma))
     x = np.array(data[f"guess{n}"], dtype=float)
     return (
         pts,
@@ -239,7 +239,7 @@ def _iterate_args(data: np.lib.npyio.NpzFile, n: int) -> tuple:
         prepared.has_normal,
         icp._index_args(prepared.index),
         x,
-        max(float(max_distance), floor),
+        gate,
         floor,
         np.zeros((3, 3)),
         np.zeros(3),

@@ -186,8 +186,7 @@ def register(
     if len(pts) < 10 or len(ref) < 10:
         return None
     x = np.array([guess.x(), guess.y(), guess.theta()], dtype=np.float64)
-    floor = MIN_PAIRING_SIGMAS * max(range_sigma_m, 1e-3)
-    gate = max(max_distance_m, floor)
+    gate, floor = pairing_distances(max_distance_m, range_sigma_m)
     jtj = np.zeros((3, 3))
     # stats: sum of w * r^2, sum of r^2, number of pairs (of the last iteration).
     stats = np.zeros(3)
@@ -227,6 +226,14 @@ def register(
         n_pairs=n_pairs,
         converged=bool(converged),
     )
+
+
+def pairing_distances(max_distance_m: float, range_sigma_m: float) -> tuple[float, float]:
+    """``(first, floor)``: ICP's pairing distance at its first iteration and the smallest it
+    shrinks to, metres (:data:`MIN_PAIRING_SIGMAS` range sigmas; the first is never below
+    it)."""
+    floor = MIN_PAIRING_SIGMAS * max(range_sigma_m, 1e-3)
+    return max(max_distance_m, floor), floor
 
 
 def _index_args(index: PointIndex) -> IndexTuple:
