@@ -105,7 +105,8 @@ def safe_masks(
     guard (``explorer.stop_distance_m``), which stops short of a wall the scan shows nearer
     than the map.
 
-    ``driven`` (bool, the map's shape): cells the robot's centre has passed. With it, one
+    ``driven`` (bool, the map's shape): cells the robot's centre has passed, 4-connected
+    along each leg (a path may not cut a corner, :func:`distance_field`). With it, one
     tier more, ``driven``: the last mask and those cells, less the occupied ones. The robot
     has been there, so its disc fits, though a scan taken since may have set a jamb a cell
     into the door it came through, closing it to every other mask.

@@ -238,7 +238,10 @@ class Strategy(ABC):
                 end = inv.compose(estimates[k + 1])
                 line.append(np.array([[end.x(), end.y()]]))
             rc = frame.xy_to_cell(np.vstack(line))
-            cv2.polylines(mask, [rc[:, ::-1].astype(np.int32).reshape(-1, 1, 2)], False, 1)
+            # 4-connected: a path may not cut a corner (:func:`navigation.distance_field`),
+            # so an 8-connected line would break at each diagonal step in a narrow door.
+            pts = [rc[:, ::-1].astype(np.int32).reshape(-1, 1, 2)]
+            cv2.polylines(mask, pts, False, 1, lineType=cv2.LINE_4)
             drawn = True
         return mask.astype(bool) if drawn else None
 
