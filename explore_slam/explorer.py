@@ -10,10 +10,7 @@ Driving is guarded as a robot's local planner guards it: the robot scans every
 the latest scan (the scan is taken at the true pose, so in the robot's own frame it is exact
 whatever the drift of the estimate). A stretch that would bring the robot's disc within
 ``explorer.stop_distance_m`` of a return stops the leg there; the strategy then decides again
-from where the robot stands, with what that scan showed. A leg refused before it has moved
-is first tried with its first stretch's end slid sideways (up to ``explorer.slide_m``, the
-nearest offset first): a plan a cell off in the map crosses a door a little too near the
-jamb the scan shows, and would be refused again from the same place at every step.
+from where the robot stands, with what that scan showed.
 
 When the strategy says it is done, the run is ``complete`` only if the completion check
 (:mod:`explore_slam.completion`) finds no reachable frontier left in the whole estimated map;
@@ -221,11 +218,8 @@ class Explorer:
                 target = gtsam.Pose2(x0 + f * dx, y0 + f * dy, heading)
                 u = est.between(target)
                 if last is not None and blocked_by(last, (u.x(), u.y()), reach):
-                    slid = slide(last, u, reach, self.config.slide_m) if not passed else None
-                    if slid is None:
-                        blocked = True
-                        break
-                    u = slid
+                    blocked = True
+                    break
                 result = self.body.move(u)
                 est = est.compose(result.odometry)
                 total = total.compose(result.odometry)
@@ -245,28 +239,6 @@ class Explorer:
         trail = along if self.strategy.wants_trail else []
         self._passed = np.array(passed).reshape(-1, 2)
         return total, dist, contact, trail, blocked, self.body.sense()
-
-
-#: Offsets :func:`slide` tries on either side, each a fraction of ``explorer.slide_m``.
-SLIDE_STEPS = 5
-
-
-def slide(scan: Scan, u: gtsam.Pose2, reach_m: float, slide_m: float) -> gtsam.Pose2 | None:
-    """The stretch ``u`` (robot frame of ``scan``) with its end moved sideways by the
-    smallest offset, ``slide_m / SLIDE_STEPS`` at a time and left before right, that
-    :func:`blocked_by` passes; None when none up to ``slide_m`` does (or ``u`` has no
-    length)."""
-    length = math.hypot(u.x(), u.y())
-    if slide_m <= 0.0 or length < 1e-9:
-        return None
-    nx, ny = -u.y() / length, u.x() / length
-    for k in range(1, SLIDE_STEPS + 1):
-        for side in (1.0, -1.0):
-            off = side * slide_m * k / SLIDE_STEPS
-            end = (u.x() + off * nx, u.y() + off * ny)
-            if not blocked_by(scan, end, reach_m):
-                return gtsam.Pose2(end[0], end[1], u.theta())
-    return None
 
 
 def blocked_by(scan: Scan, stretch_xy: tuple[float, float], reach_m: float) -> bool:
