@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -15,8 +16,9 @@ from explore_slam.completion import (
     safe_masks,
     tight_margin_m,
 )
-from explore_slam.config import FrontierConfig, NavigationConfig
-from explore_slam.grid import FREE, OCCUPIED, UNKNOWN
+from explore_slam.config import FrontierConfig, NavigationConfig, parse_config
+from explore_slam.grid import FREE, OCCUPIED, UNKNOWN, GridFrame
+from explore_slam.strategies.shortest_frontier import ShortestFrontierStrategy
 
 RES = 0.1
 RADIUS = 0.2
@@ -201,6 +203,26 @@ def test_a_driven_line_never_opens_an_occupied_cell() -> None:
     # Where the driven cells add nothing to the loosest mask there is no extra tier.
     inside = _driven(tri.shape, [(20, 10), (20, 30)])
     assert [n for n, _ in safe_masks(tri, RES, RADIUS, NAV, inside)][-1] != "driven"
+
+
+def test_a_strategys_driven_cells_cross_a_door_on_a_slant() -> None:
+    """A strategy's driven cells (:meth:`Strategy._driven_mask`) of a leg that crossed the
+    door on a slant connect through it: a path may not cut a corner, so cells touching only
+    at a corner would keep closed the door the robot came through."""
+    tri = _door_of_five()
+    frame = GridFrame(RES, (0.0, 0.0), tri.shape)
+    cfg = parse_config({"world": "tiny", "planner": "sf"}).effective()
+    cfg.grid.resolution_m = RES
+    s = ShortestFrontierStrategy(cfg)
+    # From (row 9, col 30) to (row 29, col 50) and back: through the door (rows 18-22 of
+    # column 40) at 45 degrees, a row off its middle, where no other mask comes near.
+    s.driven = [(0, np.array([[2.0, 2.0]])), (1, np.array([[-2.0, -2.0]]))]
+    estimates = [gtsam.Pose2(3.05, 0.95, 0.0), gtsam.Pose2(5.05, 2.95, 0.0)]
+    driven = s._driven_mask(frame, gtsam.Pose2(), estimates)
+    assert driven is not None and driven[:, 40].any()
+    assert _check(tri, robot=(9, 30)).complete  # beyond the door: not on the map alone
+    comp = check_completion(tri, RES, (9, 30), RADIUS, NAV, FRONT, driven=driven)
+    assert not comp.complete and comp.reachable
 
 
 @pytest.mark.parametrize("seed", range(6))

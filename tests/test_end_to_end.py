@@ -10,14 +10,11 @@ from __future__ import annotations
 
 import functools
 
-import gtsam
 import numpy as np
 import pytest
 
-from explore_slam.completion import check_completion
 from explore_slam.config import RunConfig, parse_config
 from explore_slam.experiment import RunResult, run
-from explore_slam.grid import FREE, OCCUPIED, UNKNOWN, GridFrame
 from explore_slam.world import load_world
 from explore_slam.worldgen import random_world
 
@@ -193,32 +190,6 @@ def test_every_leg_driven_is_recorded_from_its_departure(planner: str) -> None:
         assert xy[-1] == pytest.approx([end.x(), end.y()], abs=1e-6)
     check = s.remaining_frontier()
     assert check.driven is not None and check.driven[check.robot_rc]
-
-
-def test_a_diagonal_way_through_a_narrow_door_stays_open() -> None:
-    """The driven cells of a leg that crossed a door on a slant connect through it: a path
-    may not cut a corner, so cells touching only at a corner would close the door the
-    robot came through (a door of 5 free cells, too narrow for every other mask)."""
-    res = _run("tiny", 1, "sf", noise="default")
-    s = res.strategy
-    assert s is not None
-    frame = GridFrame(0.1, (0.0, 0.0), (40, 80))
-    tri = np.full(frame.shape, FREE, dtype=np.int8)
-    tri[[0, -1], :] = tri[:, [0, -1]] = OCCUPIED
-    tri[:, 40] = OCCUPIED
-    tri[18:23, 40] = FREE
-    tri[5:35, 55:79] = UNKNOWN
-    # From (row 9, col 30) to (row 29, col 50) and back: through the door (rows 18-22 of
-    # column 40) at 45 degrees, a row off its middle, where no other mask comes near.
-    s.driven = [(0, np.array([[2.0, 2.0]])), (1, np.array([[-2.0, -2.0]]))]
-    estimates = [gtsam.Pose2(3.05, 0.95, 0.0), gtsam.Pose2(5.05, 2.95, 0.0)]
-    driven = s._driven_mask(frame, gtsam.Pose2(), estimates)
-    assert driven is not None and driven[:, 40].any()
-    cfg = res.config
-    args = (tri, 0.1, (9, 30), cfg.motion.robot_radius_m, cfg.navigation, cfg.frontier)
-    assert check_completion(*args).complete  # beyond the door: not on the map alone
-    comp = check_completion(*args, driven=driven)
-    assert not comp.complete and comp.reachable
 
 
 def test_same_seed_same_result() -> None:
