@@ -261,6 +261,12 @@ class ExplorerConfig(_Section):
     stop_distance_m: float = Field(0.01, ge=0.0)
     """A leg stops short when the stretch ahead would bring the robot's disc within this of a
     return of the latest scan along it (the local planner's guard), metres."""
+    slide_m: float = Field(0.1, ge=0.0)
+    """A leg whose first stretch the guard refuses where the leg before it was refused too
+    (the robot has not moved since) is tried with that stretch's end moved sideways, in steps
+    of a fifth of this, up to this on either side, metres (a map a cell off plans a door's
+    crossing a few centimetres too near a jamb that the scan shows, and deciding again plans
+    it the same); 0 stops the leg at once."""
     rescan_radius_m: float = Field(0.5, ge=0.0)
     """The completion check never sends the robot to see a frontier from within this of a
     place it already scanned from or set out for, metres (it saw what it could there)."""

@@ -10,7 +10,11 @@ Driving is guarded as a robot's local planner guards it: the robot scans every
 the latest scan (the scan is taken at the true pose, so in the robot's own frame it is exact
 whatever the drift of the estimate). A stretch that would bring the robot's disc within
 ``explorer.stop_distance_m`` of a return stops the leg there; the strategy then decides again
-from where the robot stands, with what that scan showed.
+from where the robot stands, with what that scan showed. A leg refused before it has moved,
+when the leg before it was refused there too, is tried with its first stretch's end slid
+sideways (up to ``explorer.slide_m``, the nearest offset first): deciding again did not
+help, and a plan a cell off in the map that crosses a door a little too near the jamb the
+scan shows would be refused from the same place at every step.
 
 When the strategy says it is done, the run is ``complete`` only if the completion check
 (:mod:`explore_slam.completion`) finds no reachable frontier left in the whole estimated map;
@@ -118,6 +122,8 @@ class Explorer:
         self._passed = np.zeros((0, 2))
         """Where the last leg took the robot: ``(k, 2)`` positions by odometry after each
         stretch, metres in the departure's frame."""
+        self._refused = False
+        """The last leg was refused before the robot moved (it stands where it was refused)."""
 
     def run(self) -> Outcome:
         for ob in self.observers:
@@ -218,8 +224,13 @@ class Explorer:
                 target = gtsam.Pose2(x0 + f * dx, y0 + f * dy, heading)
                 u = est.between(target)
                 if last is not None and blocked_by(last, (u.x(), u.y()), reach):
-                    blocked = True
-                    break
+                    slid = None
+                    if self._refused and not passed:  # refused here again: slide
+                        slid = slide(last, u, reach, self.config.slide_m)
+                    if slid is None:
+                        blocked = True
+                        break
+                    u = slid
                 result = self.body.move(u)
                 est = est.compose(result.odometry)
                 total = total.compose(result.odometry)
@@ -238,7 +249,30 @@ class Explorer:
             along.pop()  # taken where the leg stops: the arrival's scan is taken there instead
         trail = along if self.strategy.wants_trail else []
         self._passed = np.array(passed).reshape(-1, 2)
+        self._refused = blocked and not passed
         return total, dist, contact, trail, blocked, self.body.sense()
+
+
+#: Offsets :func:`slide` tries on either side, each a fraction of ``explorer.slide_m``.
+SLIDE_STEPS = 5
+
+
+def slide(scan: Scan, u: gtsam.Pose2, reach_m: float, slide_m: float) -> gtsam.Pose2 | None:
+    """The stretch ``u`` (robot frame of ``scan``) with its end moved sideways by the
+    smallest offset, ``slide_m / SLIDE_STEPS`` at a time and left before right, that
+    :func:`blocked_by` passes; None when none up to ``slide_m`` does (or ``u`` has no
+    length)."""
+    length = math.hypot(u.x(), u.y())
+    if slide_m <= 0.0 or length < 1e-9:
+        return None
+    nx, ny = -u.y() / length, u.x() / length
+    for k in range(1, SLIDE_STEPS + 1):
+        for side in (1.0, -1.0):
+            off = side * slide_m * k / SLIDE_STEPS
+            end = (u.x() + off * nx, u.y() + off * ny)
+            if not blocked_by(scan, end, reach_m):
+                return gtsam.Pose2(end[0], end[1], u.theta())
+    return None
 
 
 def blocked_by(scan: Scan, stretch_xy: tuple[float, float], reach_m: float) -> bool:

@@ -1,0 +1,143 @@
+"""The explorer's motion guard: a stretch the latest scan shows blocked is not driven, and a
+leg refused before it moved, where the leg before it was refused too, slides sideways to the
+nearest stretch the scan lets pass."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import gtsam
+import numpy as np
+import pytest
+
+from explore_slam.config import ExplorerConfig, MotionConfig, SensorConfig
+from explore_slam.explorer import SLIDE_STEPS, Explorer, blocked_by, slide
+from explore_slam.ground_truth import World
+from explore_slam.sim.lidar import Scan
+from explore_slam.sim.simulation import Simulation
+from explore_slam.strategies.base import DOWN, Decision
+
+REACH = 0.21  # robot radius 0.2 m plus the default stop distance
+
+
+def _wall_scan(y: float, n: int = 720) -> Scan:
+    """A scan of an endless straight wall at ``y`` (robot frame, metres) and nothing else."""
+    angles = np.linspace(-math.pi, math.pi, n, endpoint=False)
+    with np.errstate(divide="ignore"):
+        ranges = y / np.sin(angles)
+    hits = (ranges > 0) & (ranges < 6.0)
+    return Scan(angles, np.where(hits, ranges, 6.0), hits, 6.0)
+
+
+def test_a_stretch_toward_a_wall_is_blocked_and_one_along_it_is_not() -> None:
+    scan = _wall_scan(0.3)
+    assert blocked_by(scan, (0.5, 0.2), REACH)  # ends 0.1 m off the wall
+    assert not blocked_by(scan, (1.0, 0.0), REACH)  # along it, 0.3 m off
+    # Standing nearer than the reach, moving straight off the wall is not blocked; along
+    # it is (the wall ahead comes nearer than it stands).
+    near = _wall_scan(0.15)
+    assert not blocked_by(near, (0.0, -0.5), REACH)
+    assert blocked_by(near, (0.5, 0.0), REACH)
+
+
+def test_slide_takes_the_nearest_offset_away_from_what_blocks() -> None:
+    scan = _wall_scan(0.3)
+    u = gtsam.Pose2(0.6, 0.1, 0.165)  # the end 0.2 m off the wall: refused
+    assert blocked_by(scan, (u.x(), u.y()), REACH)
+    slid = slide(scan, u, REACH, 0.1)
+    assert slid is not None
+    assert not blocked_by(scan, (slid.x(), slid.y()), REACH)
+    assert slid.theta() == pytest.approx(u.theta())
+    off = np.array([slid.x() - u.x(), slid.y() - u.y()])
+    along = np.array([u.x(), u.y()]) / math.hypot(u.x(), u.y())
+    assert off @ along == pytest.approx(0.0, abs=1e-12)  # sideways only
+    step = 0.1 / SLIDE_STEPS
+    assert np.hypot(*off) == pytest.approx(step)  # the smallest offset that passes
+    assert off[1] < 0  # away from the wall (the other side is tried first, and refused)
+    assert slide(scan, u, REACH, 0.0) is None
+
+
+def test_slide_gives_up_when_no_offset_within_reach_passes() -> None:
+    scan = _wall_scan(0.3)
+    head_on = gtsam.Pose2(0.05, 0.25, 1.4)  # into the wall: no sideways offset clears it
+    assert slide(scan, head_on, REACH, 0.1) is None
+    assert slide(scan, gtsam.Pose2(), REACH, 0.1) is None  # no stretch at all
+
+
+def _door_world() -> World:
+    """A 4 m x 3 m room at 5 cm cells split by a wall at x = 2.0-2.05 m with a door between
+    y = 1.2 and 1.8 m."""
+    occ = np.zeros((60, 80), dtype=bool)
+    occ[[0, -1], :] = occ[:, [0, -1]] = True
+    occ[:, 40] = True
+    occ[24:36, 40] = False
+    return World("door", occ, 0.05, (0.0, 0.0))
+
+
+@pytest.mark.parametrize("slide_m", [0.1, 0.0])
+def test_a_leg_a_jamb_refuses_twice_slides_through_the_door(slide_m: float) -> None:
+    # The plan crosses the door 0.2 m from its lower jamb, as a map a cell off would have it:
+    # the scan shows the jamb nearer than the reach. The first time the leg is refused before
+    # it moved (the strategy may decide otherwise from there); given the same leg again from
+    # the same place, it slides a few centimetres and passes. Without the slide it is refused
+    # every time.
+    start = gtsam.Pose2(1.7, 1.45, 0.0)
+    noiseless = MotionConfig(alpha1=0.0, alpha2=0.0, alpha3=0.0, alpha4=0.0)
+    sim = Simulation(
+        _door_world(),
+        start,
+        SensorConfig(range_sigma_m=0.0),
+        noiseless,
+        np.random.default_rng(0),
+    )
+    config = ExplorerConfig(slide_m=slide_m)
+    strategy = SimpleNamespace(wants_trail=False)  # all the driving reads of a strategy
+    explorer = Explorer(strategy, sim, config)  # type: ignore[arg-type]
+    decision = Decision(
+        DOWN,
+        waypoints=np.array([[0.0, 0.0], [0.6, -0.09], [1.2, -0.09]]),
+        departure=gtsam.Pose2(),
+        target=1,
+    )
+    _, dist, contact, _, blocked, _ = explorer._drive(decision, sim.sense())
+    assert blocked and dist == 0.0  # refused once: no slide yet
+    _, dist, contact, _, blocked, _ = explorer._drive(decision, sim.sense())
+    assert not contact and sim.contacts == 0
+    if slide_m > 0:
+        assert not blocked and dist > 1.0
+        assert sim.true_pose.x() > 2.5  # through the door
+    else:
+        assert blocked and dist == 0.0
+
+
+def test_a_leg_refused_after_the_robot_moved_does_not_slide() -> None:
+    # A leg that drives a stretch and is then refused stops there; the next leg refused at
+    # its first stretch is a first refusal at a new place, and does not slide either.
+    noiseless = MotionConfig(alpha1=0.0, alpha2=0.0, alpha3=0.0, alpha4=0.0)
+    sim = Simulation(
+        _door_world(),
+        gtsam.Pose2(1.1, 1.45, 0.0),
+        SensorConfig(range_sigma_m=0.0),
+        noiseless,
+        np.random.default_rng(0),
+    )
+    strategy = SimpleNamespace(wants_trail=False)
+    explorer = Explorer(strategy, sim, ExplorerConfig(slide_m=0.1))  # type: ignore[arg-type]
+    leg = Decision(
+        DOWN,
+        waypoints=np.array([[0.0, 0.0], [0.6, 0.0], [1.2, -0.09], [1.8, -0.09]]),
+        departure=gtsam.Pose2(),
+        target=1,
+    )
+    _, dist, _, _, blocked, _ = explorer._drive(leg, sim.sense())
+    assert blocked and dist == pytest.approx(0.6)  # one stretch, then the jamb
+    here = sim.true_pose
+    on = Decision(
+        DOWN,
+        waypoints=np.array([[here.x() - 1.1, 0.0], [1.2, -0.09], [1.8, -0.09]]),
+        departure=gtsam.Pose2(here.x() - 1.1, 0.0, 0.0),
+        target=1,
+    )
+    _, dist, contact, _, blocked, _ = explorer._drive(on, sim.sense())
+    assert blocked and dist == 0.0 and not contact
