@@ -25,7 +25,7 @@ from explore_slam.experiment import RunResult, run
 from explore_slam.explorer import Observer, Step
 from explore_slam.frontier import frontier_cells
 from explore_slam.strategies.base import DONE, DOWN, UP, VIA, Strategy
-from explore_slam.strategies.local_tree import LocalTreeStrategy, _visible_fraction
+from explore_slam.strategies.local_tree import LocalTreeStrategy, _rest_of, _visible_fraction
 from explore_slam.tree import NodeState
 from explore_slam.world import World
 
@@ -661,3 +661,19 @@ def test_icp_first_matches_are_as_true_as_the_correlative_search(
     assert np.percentile(icp[:, 0], 95) <= max(0.05, 1.5 * np.percentile(wide[:, 0], 95))
     assert np.percentile(icp[:, 1], 95) <= max(0.01, 1.5 * np.percentile(wide[:, 1], 95))
     assert icp[:, 0].max() <= 0.25 and icp[:, 1].max() <= 0.03
+
+
+def test_the_way_back_resumes_where_the_robot_stands_on_it() -> None:
+    # A leg down, reversed: from its end (4, 2) by the corner (4, 0) to the parent (0, 0).
+    back = np.array([[4.0, 2.0], [4.0, 0.0], [0.0, 0.0]])
+    # At the leg's end: the way back is the leg's.
+    rest, gap = _rest_of(back, np.array([4.05, 1.95]), 0.2)
+    assert gap == pytest.approx(0.05) and np.array_equal(rest, back[1:])
+    # Stopped short before the corner on the way down: back from there, not to the end first.
+    rest, gap = _rest_of(back, np.array([2.0, 0.1]), 0.2)
+    assert gap == pytest.approx(0.1)
+    np.testing.assert_allclose(rest, [[2.0, 0.0], [0.0, 0.0]])
+    # Far from the leg (a leg up that stopped short elsewhere): the nearest point, and how far.
+    rest, gap = _rest_of(back, np.array([6.0, 1.0]), 0.2)
+    assert gap == pytest.approx(2.0)
+    np.testing.assert_allclose(rest, [[4.0, 1.0], [4.0, 0.0], [0.0, 0.0]])

@@ -316,6 +316,37 @@ class Strategy(ABC):
         self._last_check = (key, check)
         return check
 
+    def path_on_map(
+        self, here: gtsam.Pose2, goal_xy: tuple[float, float]
+    ) -> tuple[np.ndarray, float] | None:
+        """The shortest path from the robot (``here``) to ``goal_xy`` (estimate frame) on the
+        whole estimated map, on the most cautious of the completion check's masks that
+        reaches it (:func:`~explore_slam.completion.path_on_safest`): waypoints ``(m, 2)``
+        in the estimate frame (the first is ``here``) and the length in metres, or None. For a
+        robot whose own windows show no way: the whole map is assembled for it."""
+        frame, frame_pose = self.check_frame()
+        tri = self.final_map(frame, frame_pose).tristate()
+        inv = frame_pose.inverse()
+        ends = np.array([[here.x(), here.y()], goal_xy], dtype=float)
+        rc = frame.xy_to_cell(transform_xy(inv, ends))
+        if not frame.contains(rc).all():
+            return None
+        found = path_on_safest(
+            tri,
+            frame.resolution,
+            (int(rc[0, 0]), int(rc[0, 1])),
+            (int(rc[1, 0]), int(rc[1, 1])),
+            self.cfg.motion.robot_radius_m,
+            self.cfg.navigation,
+            self._driven_mask(frame, inv, self.arrival_estimates()),
+        )
+        if found is None:
+            return None
+        way, length_cells = found
+        pts = transform_xy(frame_pose, frame.cell_to_xy(way))
+        pts[0] = ends[0]
+        return pts, length_cells * frame.resolution
+
     def onward(self, here: gtsam.Pose2) -> Onward | None:
         """Where to go on when the strategy's own rules say it is done: the nearest group the
         completion check finds left with an approach not yet used, and the path to it on the

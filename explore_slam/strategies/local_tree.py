@@ -1186,8 +1186,8 @@ class LocalTreeStrategy(Strategy):
         leg = self._legs.get(node)
         parent_est = self.node_estimate(parent)
         if leg is not None and len(leg) >= 2:
-            pts = np.array([parent_est.transformFrom(gtsam.Point2(*p)) for p in leg[::-1]])
-            pts = np.vstack([[here.x(), here.y()], pts[1:]])
+            back = np.array([parent_est.transformFrom(gtsam.Point2(*p)) for p in leg[::-1]])
+            pts = self._retraced_from(back, here, window, start, grid_est)
         else:
             pts = np.array([[here.x(), here.y()], [parent_est.x(), parent_est.y()]])
         length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
@@ -1200,6 +1200,38 @@ class LocalTreeStrategy(Strategy):
             path_length_m=length,
             reason="retraced",
         )
+
+    def _retraced_from(
+        self,
+        back: np.ndarray,
+        here: gtsam.Pose2,
+        window: OccupancyGrid,
+        start: tuple[float, float],
+        grid_est: gtsam.Pose2,
+    ) -> np.ndarray:
+        """Waypoints (estimate frame) from the robot along ``back`` (the leg down, reversed:
+        ``(k, 2)`` from its end to the parent) to the parent.
+
+        From where the robot is on it: a leg that stopped short left the robot before the
+        leg's end, and it goes back from there, not on to the end first. A robot farther
+        than its radius from the leg (it never got there: a leg up that stopped short counts
+        as arrived) first takes the shortest path in the window to the leg's nearest point;
+        with none there, the shortest path on the whole map to the parent
+        (:meth:`Strategy.path_on_map`); else straight on to the leg's second point."""
+        xy = np.array([here.x(), here.y()])
+        near = self.cfg.motion.robot_radius_m
+        rest, gap = _rest_of(back, xy, near)
+        if gap <= near:
+            return np.vstack([xy, rest])
+        local = grid_est.inverse().transformFrom(gtsam.Point2(*rest[0]))
+        path = self._plan(window, start, (float(local[0]), float(local[1])))
+        if path is not None:
+            to = transform_xy(grid_est, path.waypoints_xy)
+            return np.vstack([xy, to[1:], rest[1:]])
+        found = self.path_on_map(here, (float(back[-1, 0]), float(back[-1, 1])))
+        if found is not None:  # out of the window's reach: on the whole map, to the parent
+            return found[0]
+        return np.vstack([xy, back[1:]])
 
     def _leap(
         self,
@@ -1354,6 +1386,21 @@ class LocalTreeStrategy(Strategy):
 
     def node_states(self) -> dict[str, int]:
         return {s.value: self.tree.count(s) for s in NodeState}
+
+
+def _rest_of(way: np.ndarray, xy: np.ndarray, near_m: float) -> tuple[np.ndarray, float]:
+    """What is left of the polyline ``way`` (``(k, 2)``, k >= 2) from its point nearest to
+    ``xy``: the waypoints on from that point (which begin with it), and its distance. Within
+    ``near_m`` of the first segment, the robot stands where the way begins: ``way[1:]``."""
+    a, b = way[:-1], way[1:]
+    ab = b - a
+    t = np.clip(((xy - a) * ab).sum(axis=1) / np.maximum((ab * ab).sum(axis=1), 1e-12), 0, 1)
+    foot = a + t[:, None] * ab
+    gap = np.hypot(*(foot - xy).T)
+    k = int(np.argmin(gap))
+    if k == 0 and gap[0] <= near_m:
+        return way[1:], float(gap[0])
+    return np.vstack([foot[k], way[k + 1 :]]), float(gap[k])
 
 
 def _by_edge_minus(child: Node) -> tuple[float, int]:
