@@ -154,7 +154,7 @@ class Explorer:
                 outcome.reason = f"wall-time budget of {self.config.max_wall_s:g} s exhausted"
                 break
             odom, dist, contact, trail, blocked, scan = self._drive(decision, scan)
-            self.strategy.note_leg(k, self._passed)
+            self.strategy.note_leg(k, self._passed, blocked or contact)
             step.distance_m, step.contact, step.blocked = dist, contact, blocked
             outcome.n_blocked += int(blocked)
             outcome.travel_m += dist

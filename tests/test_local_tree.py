@@ -22,7 +22,7 @@ import pytest
 
 from explore_slam.config import parse_config
 from explore_slam.experiment import RunResult, run
-from explore_slam.explorer import Observer, Step
+from explore_slam.explorer import Explorer, Observer, Step
 from explore_slam.frontier import frontier_cells
 from explore_slam.strategies.base import DONE, DOWN, UP, VIA, Strategy
 from explore_slam.strategies.local_tree import LocalTreeStrategy, _rest_of, _visible_fraction
@@ -185,9 +185,13 @@ def _check_dfs(res: RunResult, rec: Recorder) -> None:
     ]
     for a, b in moves:
         assert tree.nodes[b].parent == a or tree.nodes[a].parent == b, (a, b)
-    # Consecutive arrivals agree with the decisions that led to them.
-    for prev, snap in zip(rec.snaps, rec.snaps[1:], strict=False):
-        assert snap.node == prev.target
+    # Consecutive arrivals agree with the decisions that led to them; a leg back (up, or
+    # via a visited node) that stopped short leaves the robot at the node it left.
+    for prev, snap, row in zip(rec.snaps, rec.snaps[1:], res.steps, strict=False):
+        if prev.kind in (UP, VIA) and (row["blocked"] or row["contact"]):
+            assert snap.node == prev.node
+        else:
+            assert snap.node == prev.target
     # Retired nodes are never visited; every visited node was arrived at.
     arrived = {row["node"] for row in res.steps}
     for n in tree:
@@ -677,3 +681,28 @@ def test_the_way_back_resumes_where_the_robot_stands_on_it() -> None:
     rest, gap = _rest_of(back, np.array([6.0, 1.0]), 0.2)
     assert gap == pytest.approx(2.0)
     np.testing.assert_allclose(rest, [[4.0, 1.0], [4.0, 0.0], [0.0, 0.0]])
+
+
+def test_a_leg_up_that_stopped_short_leaves_the_robot_at_the_node_it_left(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The first leg up is refused before it moves (as the guard refuses a stretch the scan
+    # shows blocked): the robot has not got to the parent, and decides again from the node
+    # it left, not from the parent (whose leg down it would then retrace from elsewhere).
+    refused: list[int] = []
+    drive = Explorer._drive
+
+    def refusing(self: Explorer, decision, scan):  # type: ignore[no-untyped-def]
+        if decision.kind == UP and not refused:
+            refused.append(decision.target)
+            self._passed = np.zeros((0, 2))
+            return gtsam.Pose2(), 0.0, False, [], True, self.body.sense()
+        return drive(self, decision, scan)
+
+    monkeypatch.setattr(Explorer, "_drive", refusing)
+    res, rec = _run({"world": "tiny", "start": 1, "noise": "off", "explorer": {"returns": "hops"}})
+    assert refused
+    i = next(k for k, s in enumerate(rec.snaps) if s.kind == UP)
+    assert rec.snaps[i + 1].node == rec.snaps[i].node != refused[0]
+    assert res.status == "complete" and res.result["coverage"] >= MIN_COVERAGE
+    _check_dfs(res, rec)

@@ -207,16 +207,20 @@ class Strategy(ABC):
         self.events: list[str] = []
         """What this arrival dropped or gave up, and why (drained by observers per step)."""
         self._last_check: tuple[tuple[int, int], FrontierCheck] | None = None
+        self.stopped_short = False
+        """The last leg ended before its goal (:meth:`note_leg`)."""
         self.driven: list[tuple[int, np.ndarray]] = []
         """Each leg driven: the arrival it set out from and the positions the robot passed,
         ``(k, 2)`` metres in that arrival's frame (:meth:`note_leg`)."""
 
-    def note_leg(self, departure: int, xy: np.ndarray) -> None:
+    def note_leg(self, departure: int, xy: np.ndarray, stopped_short: bool = False) -> None:
         """Record a leg the robot drove from arrival ``departure`` (an index into
         :meth:`arrival_estimates`): ``xy`` ``(k, 2)`` are the positions it passed by odometry,
         metres in the departure's frame. The completion check keeps the cells between them
         open (:func:`~explore_slam.completion.safe_masks`' ``driven`` tier), following the
-        departure's estimate as the pose graph corrects it."""
+        departure's estimate as the pose graph corrects it. ``stopped_short``: the leg ended
+        before its goal (the guard stopped it, or a contact), :attr:`stopped_short`."""
+        self.stopped_short = bool(stopped_short)
         pts = np.asarray(xy, dtype=float).reshape(-1, 2)
         if len(pts):
             self.driven.append((departure, pts))

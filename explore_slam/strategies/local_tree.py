@@ -249,10 +249,15 @@ class LocalTreeStrategy(Strategy):
             assert odometry is not None and pending is not None and pending.target is not None
             self._add_leg(key, odometry, distance_m, trail, scan, pending)
             self._odometry.append(self._odometry[-1].compose(odometry))
-            node = pending.target
-            self.key_node.append(node)
             assert self.current is not None
-            self.tree.add_edge_plus(self.current, node, distance_m)
+            node = pending.target
+            if pending.kind != DOWN and self.stopped_short:
+                # A leg back that stopped short did not get there: the robot is still on its
+                # way from the node it left, and decides again from there.
+                node = self.current
+            self.key_node.append(node)
+            if node != self.current:
+                self.tree.add_edge_plus(self.current, node, distance_m)
             if pending.kind == DOWN:
                 self.previous = self.current
                 self._optimize()
@@ -614,7 +619,10 @@ class LocalTreeStrategy(Strategy):
                     self.node_key[node], key, match.pose, match.covariance, match.floor
                 )
                 self.graph.optimize()
-                self._close(node, [node, child], None, "induced", match, key, info)
+                if node != child:
+                    self._close(node, [node, child], None, "induced", match, key, info)
+                else:  # back at the node it left (a leg that stopped short): no loop to merge
+                    self._refresh()
             matched = {node} | {self.key_node[i] for i in self.graph.loop_partners(key)}
             self._register_neighbours(key, scan, info, matched)
         if self.cfg.frontier.cross_check == "neighbours":
@@ -1178,13 +1186,29 @@ class LocalTreeStrategy(Strategy):
         grid_est: gtsam.Pose2,
         here: gtsam.Pose2,
     ) -> Decision:
-        """Up to the parent: the shortest path in the window, else the leg down retraced."""
+        """Up to the parent: the shortest path in the window; after a leg from here that
+        stopped short, the shortest path on the whole map (:meth:`Strategy.path_on_map`);
+        else the leg down retraced."""
         parent_local = grid_est.between(self.node_estimate(parent))
         path = self._plan(window, start, (parent_local.x(), parent_local.y()))
         if path is not None:
             return self._go(UP, parent, path, grid_est, here)
         leg = self._legs.get(node)
         parent_est = self.node_estimate(parent)
+        if self.stopped_short:
+            # The last leg from here stopped short, on the way the window knew: the whole
+            # map may show another.
+            found = self.path_on_map(here, (parent_est.x(), parent_est.y()))
+            if found is not None:
+                return Decision(
+                    UP,
+                    waypoints=found[0],
+                    departure=here,
+                    target=parent,
+                    goal_xy=(parent_est.x(), parent_est.y()),
+                    path_length_m=found[1],
+                    reason="on the whole map",
+                )
         if leg is not None and len(leg) >= 2:
             back = np.array([parent_est.transformFrom(gtsam.Point2(*p)) for p in leg[::-1]])
             pts = self._retraced_from(back, here, window, start, grid_est)
