@@ -1195,26 +1195,21 @@ class LocalTreeStrategy(Strategy):
             return self._go(UP, parent, path, grid_est, here)
         leg = self._legs.get(node)
         parent_est = self.node_estimate(parent)
-        if self.stopped_short:
-            # The last leg from here stopped short, on the way the window knew: the whole
-            # map may show another.
-            found = self.path_on_map(here, (parent_est.x(), parent_est.y()))
-            if found is not None:
-                return Decision(
-                    UP,
-                    waypoints=found[0],
-                    departure=here,
-                    target=parent,
-                    goal_xy=(parent_est.x(), parent_est.y()),
-                    path_length_m=found[1],
-                    reason="on the whole map",
-                )
-        if leg is not None and len(leg) >= 2:
-            back = np.array([parent_est.transformFrom(gtsam.Point2(*p)) for p in leg[::-1]])
-            pts = self._retraced_from(back, here, window, start, grid_est)
+        # After a leg from here that stopped short on the way the window knew, the whole map
+        # may show another.
+        found = (
+            self.path_on_map(here, (parent_est.x(), parent_est.y())) if self.stopped_short else None
+        )
+        if found is not None:
+            (pts, length), reason = found, "on the whole map"
         else:
-            pts = np.array([[here.x(), here.y()], [parent_est.x(), parent_est.y()]])
-        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+            if leg is not None and len(leg) >= 2:
+                back = np.array([parent_est.transformFrom(gtsam.Point2(*p)) for p in leg[::-1]])
+                pts = self._retraced_from(back, here, window, start, grid_est)
+            else:
+                pts = np.array([[here.x(), here.y()], [parent_est.x(), parent_est.y()]])
+            length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+            reason = "retraced"
         return Decision(
             UP,
             waypoints=pts,
@@ -1222,7 +1217,7 @@ class LocalTreeStrategy(Strategy):
             target=parent,
             goal_xy=(parent_est.x(), parent_est.y()),
             path_length_m=length,
-            reason="retraced",
+            reason=reason,
         )
 
     def _retraced_from(
