@@ -251,7 +251,8 @@ def scaling_record(case: ScalingCase, shares: Sequence[dict[str, Any]]) -> dict[
     Keys: ``scale``, ``planner``, ``seed``, ``world``, ``status``, ``reason``, ``n_steps``,
     ``n_nodes``, ``coverage`` (of the first run), ``cells`` (world rows x cols),
     ``decision_time_s`` (min/max/mean/median/p95) and its parts ``slam_time_s``,
-    ``map_time_s``, ``planning_time_s``, ``quarter_ratio``, ``wall_time_s`` (of the first
+    ``map_time_s``, ``planning_time_s``, ``odometry_time_s`` (laser odometry while driving,
+    per leg; no part of the decision), ``quarter_ratio``, ``wall_time_s`` (of the first
     run), ``case_runs``, ``peak_rss_mb`` (the largest of the shares' processes' peak resident
     memory; ``peak_rss_before_run_mb`` before the first run), ``decision_times_s``. Each
     step's time, in total and per part, is its median over every run of every share.
@@ -278,6 +279,7 @@ def scaling_record(case: ScalingCase, shares: Sequence[dict[str, Any]]) -> dict[
         "coverage": res["coverage"],
         "decision_time_s": time_stats(times),
         **{f"{p}_time_s": time_stats([float(t) for t in medians[p]]) for p in PARTS},
+        "odometry_time_s": time_stats([float(t) for t in medians["odometry"]]),
         "quarter_ratio": quarter_ratio(times),
         "wall_time_s": shares[0]["wall_time_s"],
         "case_runs": len(per_run),
@@ -297,12 +299,14 @@ def run_scaling_case(case: ScalingCase, queue: Any = None) -> dict[str, Any]:
 
 
 def _step_times(outcome: Any) -> dict[str, list[float]]:
-    """A run's decision time per step, in total (``decision``) and per part (seconds)."""
+    """A run's decision time per step, in total (``decision``) and per part, and the laser
+    odometry of the leg that followed it (``odometry``), seconds."""
     from explore_slam.strategies.base import PARTS
 
     return {
         "decision": list(outcome.decision_times_s),
         **{p: outcome.part_times_s(p) for p in PARTS},
+        "odometry": list(outcome.odometry_times_s),
     }
 
 

@@ -321,6 +321,10 @@ def _print_summary(result: dict[str, Any], out: Path | None) -> None:
             )
             + " ms",
         ),
+        (
+            "  avg laser odometry while driving",
+            f"{result.get('odometry_time_s', {}).get('mean', 0.0) * 1e3:.1f} ms a leg",
+        ),
         ("frontier left (reachable cells)", str(result["remaining_frontier_cells"])),
         ("contacts / legs stopped short", f"{result['contacts']} / {result['n_blocked']}"),
         ("wall time", f"{result['wall_time_s']:.1f} s"),
@@ -724,11 +728,12 @@ def _print_scaling(console: Any, records: list[dict[str, Any]]) -> None:
         caption="runs: runs of the case, each step's time the median over them; "
         "q4/q1: median of the last quarter of steps over the first; "
         "med/x1: median over the same planner's at x1; slam, map, plan: medians of the parts "
-        "of the decision time, ms; peak MB: the run's peak resident memory",
+        "of the decision time, ms; odom: median laser odometry while driving a leg (no part "
+        "of the decision), ms; peak MB: the run's peak resident memory",
     )
     for col in ("size", "planner", "status", "cov.", "nodes", "steps", "runs"):
         t.add_column(col, justify="left" if col in ("planner", "status") else "right")
-    for col in ("med ms", "slam", "map", "plan", "p95 ms", "max ms", "q4/q1", "med/x1"):
+    for col in ("med ms", "slam", "map", "plan", "odom", "p95 ms", "max ms", "q4/q1", "med/x1"):
         t.add_column(col, justify="right")
     t.add_column("peak MB", justify="right")
     for r in records:
@@ -743,7 +748,7 @@ def _print_scaling(console: Any, records: list[dict[str, Any]]) -> None:
             str(r["n_steps"]),
             str(r.get("case_runs", 1)),
             f"{dt['median'] * 1e3:.1f}",
-            *(_part_ms(r, p) for p in ("slam", "map", "planning")),
+            *(_part_ms(r, p) for p in ("slam", "map", "planning", "odometry")),
             f"{dt['p95'] * 1e3:.1f}",
             f"{dt['max'] * 1e3:.1f}",
             f"{r['quarter_ratio']:.2f}",

@@ -115,6 +115,7 @@ class _Metrics(Observer):
                 "travel_m": round(self.sim.distance_m, 4),
                 "contact": False,
                 "blocked": False,
+                "odometry_time_s": 0.0,
             }
         )
 
@@ -122,6 +123,7 @@ class _Metrics(Observer):
         self.rows[-1]["distance_m"] = round(step.distance_m, 4)
         self.rows[-1]["contact"] = step.contact
         self.rows[-1]["blocked"] = step.blocked
+        self.rows[-1]["odometry_time_s"] = step.odometry_time_s
 
 
 def resolve_start(config: RunConfig, world: World) -> tuple[float, float, float]:
@@ -246,6 +248,7 @@ def run(
         "retired_targets": dict(sorted(strategy.retired.items())),
         "decision_time_s": time_stats(times),
         **{f"{p}_time_s": time_stats(outcome.part_times_s(p)) for p in PARTS},
+        "odometry_time_s": time_stats(outcome.odometry_times_s),
         "decision_times_s": times,
         "sim_time_s": sim.sim_time_s,
         "wall_time_s": time.perf_counter() - t_start,

@@ -3,7 +3,10 @@
 The explorer only talks to the simulation through ``sense()`` and ``move()``; it never
 reads the world. Decision time is the wall time of the strategy's ``arrive`` call:
 mapping, SLAM update, frontier detection, tree update, target choice and path
-planning (DESIGN.md); simulated sensing and motion are outside it.
+planning (DESIGN.md); simulated sensing and motion are outside it. So is the laser
+odometry a strategy computes from each scan along a leg as it is taken
+(``Strategy.along``), as a robot does while it drives; it is timed on its own
+(``Step.odometry_time_s``).
 
 Driving is guarded as a robot's local planner guards it: the robot scans every
 ``explorer.trail_scan_m`` along a leg and, before each stretch, checks the stretch against
@@ -68,6 +71,9 @@ class Step:
     contact: bool = False
     blocked: bool = False
     """The leg was stopped short: a scan along it showed the way ahead blocked."""
+    odometry_time_s: float = 0.0
+    """Wall time the strategy spent on the scans along the move that followed this decision
+    (laser odometry, computed while the robot drove: no part of any decision time)."""
 
 
 class Observer:
@@ -98,6 +104,11 @@ class Outcome:
     def decision_times_s(self) -> list[float]:
         return [s.decision_time_s for s in self.steps]
 
+    @property
+    def odometry_times_s(self) -> list[float]:
+        """Laser odometry computed while driving, per step (:attr:`Step.odometry_time_s`)."""
+        return [s.odometry_time_s for s in self.steps]
+
     def part_times_s(self, part: str) -> list[float]:
         """One part of the decision time (``slam``, ``map``, ``planning``), per step."""
         return [s.parts_s.get(part, 0.0) for s in self.steps]
@@ -124,6 +135,8 @@ class Explorer:
         stretch, metres in the departure's frame."""
         self._refused = False
         """The last leg was refused before the robot moved (it stands where it was refused)."""
+        self._odometry_s = 0.0
+        """Wall time of the strategy's work on the last leg's scans along it (:meth:`_drive`)."""
 
     def run(self) -> Outcome:
         for ob in self.observers:
@@ -156,6 +169,7 @@ class Explorer:
             odom, dist, contact, trail, blocked, scan = self._drive(decision, scan)
             self.strategy.note_leg(k, self._passed, blocked or contact)
             step.distance_m, step.contact, step.blocked = dist, contact, blocked
+            step.odometry_time_s = self._odometry_s
             outcome.n_blocked += int(blocked)
             outcome.travel_m += dist
             for ob in self.observers:
@@ -198,8 +212,9 @@ class Explorer:
         Returns the odometry of the whole leg (relative pose), its length, whether the robot
         touched an obstacle (it then stops the leg), the trail (each scan along the leg with
         the odometry from the departure to it; for a strategy that asks for it,
-        ``Strategy.wants_trail``, else empty), whether the leg was stopped short, and the
-        scan at the leg's end (the arrival's).
+        ``Strategy.wants_trail``, else empty; each is handed to ``Strategy.along`` as it is
+        taken, timed in ``_odometry_s``), whether the leg was stopped short, and the scan at
+        the leg's end (the arrival's).
         """
         est = decision.departure
         total = gtsam.Pose2()
@@ -211,6 +226,8 @@ class Explorer:
         contact = blocked = False
         last: Scan | None = scan
         passed: list[tuple[float, float]] = []
+        wants = self.strategy.wants_trail
+        self._odometry_s = 0.0
         for i, (wx, wy) in enumerate(pts):
             dx, dy = float(wx) - est.x(), float(wy) - est.y()
             length = math.hypot(dx, dy)
@@ -243,11 +260,15 @@ class Explorer:
                 if every > 0 and not (k == n and i == len(pts) - 1):
                     last = self.body.sense(along=True)
                     along.append((total, last))
+                    if wants:  # laser odometry while driving
+                        t0 = time.perf_counter()
+                        self.strategy.along(total, last)
+                        self._odometry_s += time.perf_counter() - t0
             if contact or blocked:
                 break
         if blocked and along and along[-1][1] is last:
             along.pop()  # taken where the leg stops: the arrival's scan is taken there instead
-        trail = along if self.strategy.wants_trail else []
+        trail = along if wants else []
         self._passed = np.array(passed).reshape(-1, 2)
         self._refused = blocked and not passed
         return total, dist, contact, trail, blocked, self.body.sense()

@@ -51,6 +51,7 @@ TABLE_ROWS: tuple[tuple[str, str, str, bool], ...] = (
     ("Avg. time: SLAM (ms)", "slam_time_s.mean", "ms", False),
     ("Avg. time: map (ms)", "map_time_s.mean", "ms", False),
     ("Avg. time: planning (ms)", "planning_time_s.mean", "ms", False),
+    ("Avg. odometry time while driving (ms)", "odometry_time_s.mean", "ms", False),
     ("Coverage", "coverage", "{:.3f}", False),
     ("Map accuracy", "map_accuracy", "{:.3f}", False),
     ("Map accuracy, occupied", "map_accuracy_occupied", "{:.3f}", False),

@@ -28,9 +28,16 @@ TIMING_KEYS = (
     "slam_time_s",
     "map_time_s",
     "planning_time_s",
+    "odometry_time_s",
 )
 #: steps.csv columns that are wall-clock measurements.
-TIMING_COLUMNS = ("decision_time_s", "slam_time_s", "map_time_s", "planning_time_s")
+TIMING_COLUMNS = (
+    "decision_time_s",
+    "slam_time_s",
+    "map_time_s",
+    "planning_time_s",
+    "odometry_time_s",
+)
 #: tiny from start 1 with noise on: a loop the pose graph closes (dfs: 6 loop closures).
 WORLD, START, SEED = "tiny", 1, 3
 PLANNERS = ("dfs", "sf", "cost")

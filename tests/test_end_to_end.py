@@ -196,7 +196,8 @@ def test_same_seed_same_result() -> None:
     a = run(parse_config({"world": "tiny", "start": 3, "planner": "dfs", "seed": 5})).result
     b = run(parse_config({"world": "tiny", "start": 3, "planner": "dfs", "seed": 5})).result
     timings = ("decision_time_s", "decision_times_s", "wall_time_s")
-    for key in (*timings, "slam_time_s", "map_time_s", "planning_time_s"):
+    parts = ("slam_time_s", "map_time_s", "planning_time_s", "odometry_time_s")
+    for key in (*timings, *parts):
         a.pop(key)
         b.pop(key)
     assert a == b
@@ -261,6 +262,9 @@ def test_decision_time_parts_add_up(planner: str) -> None:
     assert total == pytest.approx(r["decision_time_s"]["mean"], rel=1e-9)
     assert r["map_time_s"]["max"] > 0.0 and r["planning_time_s"]["max"] > 0.0
     assert r["slam_time_s"]["max"] > 0.0
+    # Laser odometry along the legs ran while the robot drove: timed, but in no decision.
+    assert r["odometry_time_s"]["max"] > 0.0
+    assert all(row["odometry_time_s"] >= 0.0 for row in res.steps)
 
 
 # ------------------------------------------------------- the bench's campus worlds

@@ -141,3 +141,36 @@ def test_a_leg_refused_after_the_robot_moved_does_not_slide() -> None:
     )
     _, dist, contact, _, blocked, _ = explorer._drive(on, sim.sense())
     assert blocked and dist == 0.0 and not contact
+
+
+def test_each_scan_along_a_leg_is_handed_to_the_strategy_as_it_is_taken() -> None:
+    # Laser odometry runs while the robot drives: the strategy gets every scan of the trail,
+    # in order and with its odometry, before the arrival; the time it took is the leg's own.
+    noiseless = MotionConfig(alpha1=0.0, alpha2=0.0, alpha3=0.0, alpha4=0.0)
+    sim = Simulation(
+        _door_world(),
+        gtsam.Pose2(0.6, 1.45, 0.0),
+        SensorConfig(range_sigma_m=0.0),
+        noiseless,
+        np.random.default_rng(0),
+    )
+    seen: list[tuple[gtsam.Pose2, Scan, int]] = []
+    strategy = SimpleNamespace(
+        wants_trail=True, along=lambda o, s: seen.append((o, s, len(sim.log)))
+    )
+    explorer = Explorer(strategy, sim, ExplorerConfig(trail_scan_m=0.25))  # type: ignore[arg-type]
+    leg = Decision(
+        DOWN, waypoints=np.array([[0.0, 0.0], [1.0, 0.0]]), departure=gtsam.Pose2(), target=1
+    )
+    _, dist, _, trail, blocked, _ = explorer._drive(leg, sim.sense())
+    assert not blocked and dist == pytest.approx(1.0)
+    assert len(trail) == 3 and len(seen) == 3
+    for (o, s), (o_seen, s_seen, n_scans) in zip(trail, seen, strict=True):
+        assert s is s_seen and o.equals(o_seen, 0.0)
+        assert sim.log[n_scans - 1].scan is s  # handed over right after it was taken
+    assert explorer._odometry_s > 0.0
+    # A strategy that keeps no trail gets none, and no time is counted.
+    strategy.wants_trail = False
+    seen.clear()
+    _, _, _, trail, _, _ = explorer._drive(leg, sim.sense())
+    assert trail == [] and seen == [] and explorer._odometry_s == 0.0

@@ -124,6 +124,54 @@ def test_laser_leg_from_a_prepared_departure_scan_is_the_same() -> None:
     assert not plain.equals(other, 1e-6)
 
 
+def _trail(odo: list[gtsam.Pose2], scans: list[Scan]) -> tuple[list, gtsam.Pose2]:
+    total, trail = gtsam.Pose2(), []
+    for k, step in enumerate(odo[:-1]):
+        total = total.compose(step)
+        trail.append((total, scans[k + 1]))
+    return trail, total.compose(odo[-1])
+
+
+def test_laser_odometry_fed_while_driving_is_the_leg_at_once() -> None:
+    # Each trail scan registered as it is taken leaves the arrival the last pair; the leg is
+    # bit for bit the one registered all at once.
+    _, odo, scans, _ = _leg(1)
+    fe = _frontend()
+    trail, wheel = _trail(odo, scans)
+    at_once, cov = fe.laser_leg(scans[0], trail, wheel, scans[-1])
+    leg = fe.start_leg(scans[0])
+    for o, s in trail:
+        leg.add(o, s)
+    assert len(leg) == len(trail)
+    online, cov_online = leg.close(trail, wheel, scans[-1])
+    assert at_once.equals(online, 0.0) and np.array_equal(cov, cov_online)
+    # Fed half the trail, it registers the rest at the arrival: the same leg again.
+    half = fe.start_leg(scans[0])
+    for o, s in trail[:3]:
+        half.add(o, s)
+    part, cov_part = half.close(trail, wheel, scans[-1])
+    assert at_once.equals(part, 0.0) and np.array_equal(cov, cov_part)
+
+
+def test_laser_odometry_drops_a_scan_the_trail_no_longer_holds() -> None:
+    # A leg stopped short just after a scan along it: that scan is dropped from the trail (the
+    # arrival's is taken there instead), so the leg must not keep its step either.
+    _, odo, scans, _ = _leg(2)
+    fe = _frontend()
+    trail, _ = _trail(odo, scans)
+    leg = fe.start_leg(scans[0])
+    for o, s in trail:
+        leg.add(o, s)
+    stopped = trail[:-1]
+    arrival_odometry = trail[-1][0]
+    online, cov_online = leg.close(stopped, arrival_odometry, scans[-2])
+    at_once, cov = fe.laser_leg(scans[0], stopped, arrival_odometry, scans[-2])
+    assert at_once.equals(online, 0.0) and np.array_equal(cov, cov_online)
+    # Keeping the dropped scan's step would register the arrival against itself: another leg.
+    with_it = fe.laser_leg(scans[0], trail, arrival_odometry, scans[-2])[1]
+    assert not np.array_equal(with_it, cov)
+
+
 def test_leg_without_a_trail_is_wheel_odometry() -> None:
     fe = _frontend()
     g = PoseGraph(SlamConfig())

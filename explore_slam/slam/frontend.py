@@ -6,6 +6,9 @@ does with the corrected poses afterwards:
 * :meth:`FrontEnd.add_leg`: the odometry factor of one leg, by laser odometry along the
   leg's trail scans (ICP of each consecutive pair, gated against wheel odometry and fused
   with it) or, without a trail, wheel odometry with the motion model's covariance;
+* :class:`LaserLeg` (:meth:`FrontEnd.start_leg`): that laser odometry computed as the robot
+  drives, each scan along the leg registered when it is taken, so that the arrival is left
+  with the last pair only;
 * :meth:`FrontEnd.register`: ICP of a scan against a reference scan from a guess, with the
   acceptance checks of ``slam.icp_*``;
 * :meth:`FrontEnd.consistent`: the chi-square gate of a measured relative pose against the
@@ -23,7 +26,6 @@ the later pose, then heading).
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Sequence
 
@@ -42,7 +44,7 @@ from explore_slam.slam.icp import (
 from explore_slam.slam.odometry import leg_covariance, propagate
 from explore_slam.slam.pose_graph import PoseGraph
 
-__all__ = ["FrontEnd", "fuse", "gate_distance", "within_gate"]
+__all__ = ["FrontEnd", "LaserLeg", "fuse", "gate_distance", "within_gate"]
 
 
 def fuse(
@@ -129,6 +131,7 @@ class FrontEnd:
         trail: Sequence[tuple[gtsam.Pose2, Scan]] = (),
         scan: Scan | None = None,
         last_ref: ReferenceScan | None = None,
+        leg: LaserLeg | None = None,
     ) -> None:
         """The odometry factor ``key - 1 -> key`` of the leg that ended at arrival ``key``.
 
@@ -141,14 +144,18 @@ class FrontEnd:
         odometry with its covariance times ``slam.trail_gate_inflation``, keeps its wheel
         odometry and the motion model's covariance; one that passes is fused with it),
         composed with its covariance propagated. ``last_ref``: ``last_scan`` already prepared
-        for ICP (:func:`~explore_slam.slam.icp.prepare`), if the caller keeps it.
+        for ICP (:func:`~explore_slam.slam.icp.prepare`), if the caller keeps it. ``leg``:
+        the leg's laser odometry as fed while the robot drove (:meth:`start_leg`), which
+        then only registers what it has not yet (``last_scan`` and ``last_ref`` unused).
         """
         motion = self.motion
         if last_scan is None or scan is None or not trail:
             cov = leg_covariance(departure, waypoints, motion)
             graph.add_odometry(key - 1, key, odometry, distance_m, cov)
             return
-        total, cov = self.laser_leg(last_scan, trail, odometry, scan, last_ref)
+        if leg is None:
+            leg = self.start_leg(last_scan, last_ref)
+        total, cov = leg.close(trail, odometry, scan)
         s = self.slam
         # The laser leg is floored like a registration, or like the wheel odometry where that
         # is tighter (exact under ``noise: off``).
@@ -167,27 +174,30 @@ class FrontEnd:
         last_ref: ReferenceScan | None = None,
     ) -> tuple[gtsam.Pose2, np.ndarray]:
         """The leg's relative pose and covariance (3, 3) by laser odometry (:meth:`add_leg`;
-        ``last_ref``: ``last_scan`` prepared for ICP, or None)."""
+        ``last_ref``: ``last_scan`` prepared for ICP, or None), all of it at once: what a
+        :class:`LaserLeg` fed the trail while the robot drove gives at the arrival."""
+        return LaserLeg(self, last_scan, last_ref).close(trail, odometry, scan)
+
+    def start_leg(self, last_scan: Scan, last_ref: ReferenceScan | None = None) -> LaserLeg:
+        """Laser odometry of a leg that sets off where ``last_scan`` was taken, to be fed
+        its trail scans as they come (:class:`LaserLeg`)."""
+        return LaserLeg(self, last_scan, last_ref)
+
+    def odometry_step(
+        self, reference: np.ndarray | ReferenceScan, points: np.ndarray, guess: gtsam.Pose2
+    ) -> tuple[gtsam.Pose2, np.ndarray]:
+        """One step of laser odometry: the scan ``points`` registered against the scan
+        before it (``reference``) from their wheel-odometry offset ``guess``, gated against
+        it (covariance times ``slam.trail_gate_inflation``) and fused with it; the wheel
+        odometry and the motion model's covariance where ICP fails or the gate refuses."""
         s = self.slam
-        chain = [(gtsam.Pose2(), last_scan), *trail, (odometry, scan)]
-        points = [c[1].points() for c in chain]
-        refs: list[np.ndarray | ReferenceScan] = list(points)
-        if last_ref is not None:
-            refs[0] = last_ref
-        total = gtsam.Pose2()
-        cov = np.zeros((3, 3))
-        for i, ((o1, _), (o2, _)) in enumerate(itertools.pairwise(chain)):
-            guess = o1.between(o2)
-            step = guess
-            q = leg_covariance(gtsam.Pose2(), np.array([[guess.x(), guess.y()]]), self.motion)
-            found = self.register(points[i + 1], refs[i], guess)
-            if found is not None:
-                pose, c_icp = found
-                if within_gate(guess, q * s.trail_gate_inflation, pose, c_icp, s):
-                    step, q = fuse(pose, c_icp, guess, q)
-            cov = propagate(cov, step, q)
-            total = total.compose(step)
-        return total, cov
+        q = leg_covariance(gtsam.Pose2(), np.array([[guess.x(), guess.y()]]), self.motion)
+        found = self.register(points, reference, guess)
+        if found is not None:
+            pose, c_icp = found
+            if within_gate(guess, q * s.trail_gate_inflation, pose, c_icp, s):
+                return fuse(pose, c_icp, guess, q)
+        return guess, q
 
     # ---------------------------------------------------- registration
     def register(
@@ -274,3 +284,67 @@ class FrontEnd:
             graph.add_loop(k, key, pose, cov, self.icp_floor)
             added += 1
         return added
+
+
+class LaserLeg:
+    """Laser odometry of one leg, computed as its scans come: the robot registers each scan
+    along the leg against the one before it while it drives (:meth:`add`), so that at the
+    arrival only the last pair is left (:meth:`close`).
+
+    The leg sets off where ``first`` was taken (``first_ref``: that scan prepared for ICP,
+    or None). Each step is :meth:`FrontEnd.odometry_step`, composed and its covariance
+    propagated in the order of the scans, so the leg comes out bit for bit what
+    :meth:`FrontEnd.laser_leg` gives for the same scans.
+    """
+
+    def __init__(
+        self, frontend: FrontEnd, first: Scan, first_ref: ReferenceScan | None = None
+    ) -> None:
+        self.frontend = frontend
+        self.first = first
+        self._first_ref = first_ref
+        self._scans: list[Scan] = []
+        """The trail scans registered so far, in order."""
+        self._states: list[tuple[gtsam.Pose2, gtsam.Pose2, np.ndarray, np.ndarray]] = []
+        """After each of them: its odometry from the departure, the leg so far, its
+        covariance, and its hit endpoints (the next step's reference)."""
+
+    def __len__(self) -> int:
+        return len(self._scans)
+
+    def _state(self) -> tuple[gtsam.Pose2, gtsam.Pose2, np.ndarray, np.ndarray | ReferenceScan]:
+        if self._states:
+            return self._states[-1]
+        ref = self._first_ref if self._first_ref is not None else self.first.points()
+        return gtsam.Pose2(), gtsam.Pose2(), np.zeros((3, 3)), ref
+
+    def add(self, odometry: gtsam.Pose2, scan: Scan) -> None:
+        """Register a scan taken along the leg, ``odometry`` from the departure to it (robot
+        frame of the departure), against the scan before it."""
+        o1, total, cov, ref = self._state()
+        points = scan.points()
+        step, q = self.frontend.odometry_step(ref, points, o1.between(odometry))
+        self._scans.append(scan)
+        self._states.append((odometry, total.compose(step), propagate(cov, step, q), points))
+
+    def close(
+        self, trail: Sequence[tuple[gtsam.Pose2, Scan]], odometry: gtsam.Pose2, scan: Scan
+    ) -> tuple[gtsam.Pose2, np.ndarray]:
+        """The leg's relative pose and covariance (3, 3) at the arrival: ``trail`` is the
+        leg's scans along it (with their odometry from the departure) and ``scan`` the
+        arrival's at ``odometry``. The scans :meth:`add` registered that open the trail are
+        kept, one it registered that the trail does not hold (taken where the leg stopped,
+        where the arrival's scan is taken instead) is dropped, and the rest is registered
+        now."""
+        kept = 0
+        for (_, t), s in zip(trail, self._scans, strict=False):
+            if t is not s:
+                break
+            kept += 1
+        del self._scans[kept:], self._states[kept:]
+        for o, t in trail[kept:]:
+            self.add(o, t)
+        self.add(odometry, scan)
+        _, total, cov, _ = self._states.pop()
+        self._scans.pop()
+        return total, cov

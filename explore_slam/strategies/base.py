@@ -19,6 +19,7 @@ from explore_slam.completion import Completion, FrontierGroup, check_completion,
 from explore_slam.config import GridConfig, RunConfig
 from explore_slam.grid import GridFrame, OccupancyGrid, transform_xy
 from explore_slam.sim.lidar import Scan
+from explore_slam.slam.frontend import LaserLeg
 
 #: The parts of a decision's time (DESIGN.md): SLAM front end and pose graph; local maps,
 #: merges and global-map upkeep; frontiers, tree, target and path.
@@ -212,6 +213,8 @@ class Strategy(ABC):
         self.driven: list[tuple[int, np.ndarray]] = []
         """Each leg driven: the arrival it set out from and the positions the robot passed,
         ``(k, 2)`` metres in that arrival's frame (:meth:`note_leg`)."""
+        self._leg: LaserLeg | None = None
+        """The laser odometry of the leg being driven, fed by :meth:`along`."""
 
     def note_leg(self, departure: int, xy: np.ndarray, stopped_short: bool = False) -> None:
         """Record a leg the robot drove from arrival ``departure`` (an index into
@@ -388,6 +391,29 @@ class Strategy(ABC):
     def wants_trail(self) -> bool:
         """Whether the explorer should take scans along each leg (see :meth:`arrive`)."""
         return False
+
+    def along(self, odometry: gtsam.Pose2, scan: Scan) -> None:
+        """A scan taken along the leg being driven, ``odometry`` from the departure to it
+        (robot frame of the departure): the explorer hands each to a strategy that
+        :attr:`wants_trail` as it is taken. The leg's laser odometry (:meth:`start_leg`)
+        registers it there and then, as a robot does while it drives, so that work is no part
+        of the next decision (the explorer times it on its own: ``odometry_time_s``)."""
+        if self._leg is None:
+            self._leg = self.start_leg()
+        if self._leg is not None:
+            self._leg.add(odometry, scan)
+
+    def start_leg(self) -> LaserLeg | None:
+        """The laser odometry of the leg setting off, from the departure's scan
+        (:meth:`~explore_slam.slam.frontend.FrontEnd.start_leg`); None (the default) for a
+        strategy that keeps none."""
+        return None
+
+    def take_leg(self) -> LaserLeg | None:
+        """The laser odometry :meth:`along` fed on the leg just driven (None if it fed
+        none), handed over at the arrival and forgotten."""
+        leg, self._leg = self._leg, None
+        return leg
 
     @abstractmethod
     def arrive(

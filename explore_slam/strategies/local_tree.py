@@ -51,7 +51,7 @@ from explore_slam.frontier import (
 from explore_slam.grid import GridFrame, OccupancyGrid, transform_xy
 from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
-from explore_slam.slam.frontend import FrontEnd
+from explore_slam.slam.frontend import FrontEnd, LaserLeg
 from explore_slam.slam.icp import ReferenceScan, prepare
 from explore_slam.slam.pose_graph import PoseGraph, moved_rows
 from explore_slam.slam.scan_match import (
@@ -290,17 +290,11 @@ class LocalTreeStrategy(Strategy):
     ) -> None:
         """The odometry factor of the leg that ended at arrival ``key``
         (:meth:`FrontEnd.add_leg`: laser odometry along the trail, else wheel odometry).
-        A leg that set off from a node's first visit starts from that node's scan, prepared
-        for ICP once for this and for the node's registrations (:meth:`_ref`)."""
-        departed = self.current
-        last_ref = None
-        if (
-            self.wants_trail
-            and departed is not None
-            and self._last_scan is not None
-            and self._scans.get(departed) is self._last_scan
-        ):
-            last_ref = self._ref(departed)
+        The trail was registered while the robot drove (:meth:`along`), so the last pair
+        is what is left; a trail handed over without that is registered here. A leg that set
+        off from a node's first visit starts from that node's scan, prepared for ICP once for
+        this and for the node's registrations (:meth:`_departure_ref`)."""
+        leg = self.take_leg()
         self.frontend.add_leg(
             self.graph,
             key,
@@ -311,8 +305,27 @@ class LocalTreeStrategy(Strategy):
             self._last_scan if self.wants_trail else None,
             trail,
             scan,
-            last_ref,
+            None if leg is not None else self._departure_ref(),
+            leg,
         )
+
+    def start_leg(self) -> LaserLeg | None:
+        if not self.wants_trail or self._last_scan is None:
+            return None
+        return self.frontend.start_leg(self._last_scan, self._departure_ref())
+
+    def _departure_ref(self) -> ReferenceScan | None:
+        """The departure's scan prepared for ICP when it is a node's first scan (prepared
+        once for the leg and for the node's registrations, :meth:`_ref`), else None."""
+        departed = self.current
+        if (
+            self.wants_trail
+            and departed is not None
+            and self._last_scan is not None
+            and self._scans.get(departed) is self._last_scan
+        ):
+            return self._ref(departed)
+        return None
 
     # ---------------------------------------------------------- new nodes
     @timed(MAP)

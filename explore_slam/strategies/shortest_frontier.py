@@ -78,7 +78,7 @@ from explore_slam.navigation import (
     traversable_mask,
 )
 from explore_slam.sim.lidar import Scan
-from explore_slam.slam.frontend import FrontEnd
+from explore_slam.slam.frontend import FrontEnd, LaserLeg
 from explore_slam.slam.icp import ReferenceScan, prepare
 from explore_slam.slam.pose_graph import PoseGraph, moved_rows
 from explore_slam.strategies.base import (
@@ -328,6 +328,11 @@ class ShortestFrontierStrategy(Strategy):
     def wants_trail(self) -> bool:
         return self.graph is not None and self.cfg.slam.icp
 
+    def start_leg(self) -> LaserLeg | None:
+        if not self.wants_trail or not self._scans:
+            return None
+        return self.frontend.start_leg(self._scans[-1])
+
     def final_map(self, frame: GridFrame, frame_pose: gtsam.Pose2) -> OccupancyGrid:
         """Every scan re-rasterised at its estimated pose over ``frame``."""
         placed = list(enumerate(self.arrival_estimates()))
@@ -394,6 +399,7 @@ class ShortestFrontierStrategy(Strategy):
             last,
             trail,
             scan,
+            leg=self.take_leg(),
         )
         added = 0
         if s.icp and s.neighbour_matches > 0:

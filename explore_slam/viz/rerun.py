@@ -106,6 +106,7 @@ METRICS = {
     "decision_time_ms/slam": "decision time: SLAM front end and pose graph (ms)",
     "decision_time_ms/map": "decision time: local maps, merges, global map (ms)",
     "decision_time_ms/planning": "decision time: frontiers, tree, target, path (ms)",
+    "odometry_time_ms": "laser odometry while driving, per leg (ms)",
     "coverage": "coverage (fraction of reachable free cells)",
     "travel_distance_m": "travel distance, odometry (m)",
     "ate_m": "ATE RMSE of arrivals (m)",
@@ -517,6 +518,7 @@ class RerunObserver(Observer):
         # The step's events go out in one batch, stamped where the move starts.
         self._at(step.step)
         self._scalar("travel_distance_m", self._travel_m)
+        self._scalar("odometry_time_ms", 1e3 * step.odometry_time_s)
 
     def on_finish(self, outcome: Outcome, strategy: Strategy) -> None:
         self._cols.send()  # the exact rows below must come after the queued ones
