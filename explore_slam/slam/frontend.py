@@ -38,6 +38,7 @@ from explore_slam.slam.faults import FaultModel
 from explore_slam.slam.icp import (
     DEGENERATE_RATIO,
     ReferenceScan,
+    prepare,
     register,
     without_degenerate,
 )
@@ -286,6 +287,11 @@ class FrontEnd:
         return added
 
 
+#: A laser leg after a scan: that scan's odometry from the departure, the leg's relative pose
+#: so far and its covariance (3, 3), and the scan as the next step's ICP reference.
+_LegState = tuple[gtsam.Pose2, gtsam.Pose2, np.ndarray, np.ndarray | ReferenceScan]
+
+
 class LaserLeg:
     """Laser odometry of one leg, computed as its scans come: the robot registers each scan
     along the leg against the one before it while it drives (:meth:`add`), so that at the
@@ -305,14 +311,14 @@ class LaserLeg:
         self._first_ref = first_ref
         self._scans: list[Scan] = []
         """The trail scans registered so far, in order."""
-        self._states: list[tuple[gtsam.Pose2, gtsam.Pose2, np.ndarray, np.ndarray]] = []
+        self._states: list[_LegState] = []
         """After each of them: its odometry from the departure, the leg so far, its
-        covariance, and its hit endpoints (the next step's reference)."""
+        covariance, and the scan prepared as the next step's reference."""
 
     def __len__(self) -> int:
         return len(self._scans)
 
-    def _state(self) -> tuple[gtsam.Pose2, gtsam.Pose2, np.ndarray, np.ndarray | ReferenceScan]:
+    def _state(self) -> _LegState:
         if self._states:
             return self._states[-1]
         ref = self._first_ref if self._first_ref is not None else self.first.points()
@@ -320,12 +326,19 @@ class LaserLeg:
 
     def add(self, odometry: gtsam.Pose2, scan: Scan) -> None:
         """Register a scan taken along the leg, ``odometry`` from the departure to it (robot
-        frame of the departure), against the scan before it."""
+        frame of the departure), against the scan before it; the scan is then prepared for
+        ICP as the next one's reference, while the robot drives on."""
+        self._scans.append(scan)
+        self._states.append(self._step(odometry, scan, ahead=True))
+
+    def _step(self, odometry: gtsam.Pose2, scan: Scan, ahead: bool) -> _LegState:
+        """The state after registering ``scan``: with ``ahead``, its points prepared for ICP
+        (:func:`~explore_slam.slam.icp.prepare`) as the reference of the step after it."""
         o1, total, cov, ref = self._state()
         points = scan.points()
         step, q = self.frontend.odometry_step(ref, points, o1.between(odometry))
-        self._scans.append(scan)
-        self._states.append((odometry, total.compose(step), propagate(cov, step, q), points))
+        nxt: np.ndarray | ReferenceScan = prepare(points) if ahead else points
+        return odometry, total.compose(step), propagate(cov, step, q), nxt
 
     def close(
         self, trail: Sequence[tuple[gtsam.Pose2, Scan]], odometry: gtsam.Pose2, scan: Scan
@@ -344,7 +357,5 @@ class LaserLeg:
         del self._scans[kept:], self._states[kept:]
         for o, t in trail[kept:]:
             self.add(o, t)
-        self.add(odometry, scan)
-        _, total, cov, _ = self._states.pop()
-        self._scans.pop()
+        _, total, cov, _ = self._step(odometry, scan, ahead=False)
         return total, cov

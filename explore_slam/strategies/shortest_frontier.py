@@ -331,7 +331,8 @@ class ShortestFrontierStrategy(Strategy):
     def start_leg(self) -> LaserLeg | None:
         if not self.wants_trail or not self._scans:
             return None
-        return self.frontend.start_leg(self._scans[-1])
+        # Prepared once, for the leg and for later registrations with this arrival.
+        return self.frontend.start_leg(self._scans[-1], self._ref(len(self._scans) - 1))
 
     def final_map(self, frame: GridFrame, frame_pose: gtsam.Pose2) -> OccupancyGrid:
         """Every scan re-rasterised at its estimated pose over ``frame``."""
