@@ -75,6 +75,14 @@ def _door_world() -> World:
     return World("door", occ, 0.05, (0.0, 0.0))
 
 
+def _door_sim(start: gtsam.Pose2) -> Simulation:
+    """The door world from ``start``, with exact motion and ranges."""
+    noiseless = MotionConfig(alpha1=0.0, alpha2=0.0, alpha3=0.0, alpha4=0.0)
+    return Simulation(
+        _door_world(), start, SensorConfig(range_sigma_m=0.0), noiseless, np.random.default_rng(0)
+    )
+
+
 @pytest.mark.parametrize("slide_m", [0.1, 0.0])
 def test_a_leg_a_jamb_refuses_twice_slides_through_the_door(slide_m: float) -> None:
     # The plan crosses the door 0.2 m from its lower jamb, as a map a cell off would have it:
@@ -83,14 +91,7 @@ def test_a_leg_a_jamb_refuses_twice_slides_through_the_door(slide_m: float) -> N
     # the same place, it slides a few centimetres and passes. Without the slide it is refused
     # every time.
     start = gtsam.Pose2(1.7, 1.45, 0.0)
-    noiseless = MotionConfig(alpha1=0.0, alpha2=0.0, alpha3=0.0, alpha4=0.0)
-    sim = Simulation(
-        _door_world(),
-        start,
-        SensorConfig(range_sigma_m=0.0),
-        noiseless,
-        np.random.default_rng(0),
-    )
+    sim = _door_sim(start)
     config = ExplorerConfig(slide_m=slide_m)
     strategy = SimpleNamespace(wants_trail=False)  # all the driving reads of a strategy
     explorer = Explorer(strategy, sim, config)  # type: ignore[arg-type]
@@ -114,14 +115,7 @@ def test_a_leg_a_jamb_refuses_twice_slides_through_the_door(slide_m: float) -> N
 def test_a_leg_refused_after_the_robot_moved_does_not_slide() -> None:
     # A leg that drives a stretch and is then refused stops there; the next leg refused at
     # its first stretch is a first refusal at a new place, and does not slide either.
-    noiseless = MotionConfig(alpha1=0.0, alpha2=0.0, alpha3=0.0, alpha4=0.0)
-    sim = Simulation(
-        _door_world(),
-        gtsam.Pose2(1.1, 1.45, 0.0),
-        SensorConfig(range_sigma_m=0.0),
-        noiseless,
-        np.random.default_rng(0),
-    )
+    sim = _door_sim(gtsam.Pose2(1.1, 1.45, 0.0))
     strategy = SimpleNamespace(wants_trail=False)
     explorer = Explorer(strategy, sim, ExplorerConfig(slide_m=0.1))  # type: ignore[arg-type]
     leg = Decision(
@@ -146,14 +140,7 @@ def test_a_leg_refused_after_the_robot_moved_does_not_slide() -> None:
 def test_each_scan_along_a_leg_is_handed_to_the_strategy_as_it_is_taken() -> None:
     # Laser odometry runs while the robot drives: the strategy gets every scan of the trail,
     # in order and with its odometry, before the arrival; the time it took is the leg's own.
-    noiseless = MotionConfig(alpha1=0.0, alpha2=0.0, alpha3=0.0, alpha4=0.0)
-    sim = Simulation(
-        _door_world(),
-        gtsam.Pose2(0.6, 1.45, 0.0),
-        SensorConfig(range_sigma_m=0.0),
-        noiseless,
-        np.random.default_rng(0),
-    )
+    sim = _door_sim(gtsam.Pose2(0.6, 1.45, 0.0))
     seen: list[tuple[gtsam.Pose2, Scan, int]] = []
     strategy = SimpleNamespace(
         wants_trail=True, along=lambda o, s: seen.append((o, s, len(sim.log)))
