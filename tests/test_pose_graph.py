@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 
 from explore_slam.config import SlamConfig
-from explore_slam.slam.pose_graph import PoseGraph, floor_covariance
+from explore_slam.slam.pose_graph import (
+    ISAM2_CONVERGED_STEP,
+    ISAM2_MAX_EXTRA_UPDATES,
+    ISAM2_RELINEARIZE_THRESHOLD,
+    PoseGraph,
+    _max_step,
+    floor_covariance,
+    retract_rows,
+)
 
 
 def _cfg(**overrides: object) -> SlamConfig:
@@ -298,9 +306,9 @@ def test_keys_read_one_by_one_after_an_update_are_the_whole_estimate() -> None:
     assert g.pose(32).equals(guess, 1e-12)
     arr = g.pose_array()
     assert arr.shape == (33, 3)
-    for k in range(32):
+    for k in range(32):  # retracted row by row: the same to rounding (test_pose_array_...)
         p = whole.atPose2(k)
-        np.testing.assert_array_equal(arr[k], [p.x(), p.y(), p.theta()])
+        np.testing.assert_allclose(arr[k], [p.x(), p.y(), p.theta()], rtol=0.0, atol=1e-12)
     np.testing.assert_allclose(arr[32], [guess.x(), guess.y(), guess.theta()], atol=1e-12)
     g.add_loop(*loops[-1][:2], loops[-1][2], None)
     g.optimize()
@@ -312,3 +320,167 @@ def test_keys_read_one_by_one_after_an_update_are_the_whole_estimate() -> None:
     for k, p in poses.items():
         assert p.equals(whole.atPose2(k), 0.0)
     assert g.error() == pytest.approx(float(g._graph.error(whole)), rel=1e-12)
+
+
+def test_retract_rows_is_gtsams_retraction() -> None:
+    """Row by row, the vectorised retraction is ``Pose2.retract`` to rounding: far from the
+    origin, at every heading, with a turn of nothing, of almost nothing and of nearly pi."""
+    rng = np.random.default_rng(5)
+    n = 400
+    points = np.column_stack(
+        [rng.uniform(-500, 500, n), rng.uniform(-500, 500, n), rng.uniform(-np.pi, np.pi, n)]
+    )
+    steps = rng.normal(0.0, 0.3, (n, 3))
+    steps[:50, 2] = 0.0
+    steps[50:100, 2] = rng.normal(0.0, 1e-12, 50)
+    steps[100:150, 2] = rng.choice([-1.0, 1.0], 50) * rng.uniform(3.0, 3.14, 50)
+    out = retract_rows(points, steps)
+    for row, p, v in zip(out, points, steps, strict=True):
+        want = gtsam.Pose2(*p).retract(v)
+        np.testing.assert_allclose(row[:2], [want.x(), want.y()], rtol=0.0, atol=1e-10)
+        assert abs(math.remainder(row[2] - want.theta(), 2 * math.pi)) < 1e-12
+        assert -math.pi <= row[2] <= math.pi
+
+
+def _drifting_graph_steps(
+    rng: np.random.Generator, n: int
+) -> list[tuple[int, gtsam.Pose2, list[tuple[int, gtsam.Pose2]]]]:
+    """A winding path with drifting odometry and loops back up to 300 poses: the corrections
+    are large enough that ISAM2 relinearises poses far from the newest."""
+    truth = [gtsam.Pose2()]
+    steps = []
+    for k in range(1, n):
+        leg = gtsam.Pose2(0.5, 0.0, 0.4 * math.sin(k / 11.0))
+        truth.append(truth[-1].compose(leg))
+        noisy = leg.compose(gtsam.Pose2(*rng.normal(0.0, [0.03, 0.03, 0.02])))
+        loops = []
+        if k > 20 and rng.random() < 0.25:
+            i = int(rng.integers(max(0, k - 300), k - 5))
+            loops.append((i, truth[i].between(truth[k])))
+        steps.append((k, noisy, loops))
+    return steps
+
+
+def test_pose_array_follows_isam2_through_relinearisations() -> None:
+    """The array kept from ISAM2's steps and marked keys is ISAM2's whole estimate at every
+    read, however many updates (and relinearisations) lie between two reads, and whether or
+    not the whole estimate was made in between."""
+    rng = np.random.default_rng(3)
+    g = PoseGraph(_cfg())
+    g.add_prior(0, gtsam.Pose2())
+    g.optimize()
+    reads = 0
+    for k, leg, loops in _drifting_graph_steps(rng, 600):
+        g.add_odometry(k - 1, k, leg, 0.5)
+        for i, m in loops:
+            g.add_loop(i, k, m, None)
+        g.optimize()
+        if rng.random() < 0.05:
+            g.poses()  # the whole estimate made by another query
+        if rng.random() < 0.3:
+            assert g._isam is not None
+            whole = np.asarray(gtsam.utilities.extractPose2(g._isam.calculateEstimate()))
+            np.testing.assert_allclose(g.pose_array(), whole, rtol=0.0, atol=1e-9)
+            reads += 1
+    assert reads > 100
+
+
+def test_no_extra_update_is_made_once_nothing_is_left_to_relinearise() -> None:
+    """An extra ISAM2 update after a loop is skipped once no Gauss-Newton step reaches the
+    relinearisation threshold: it would change nothing. The estimate is the same, bit for
+    bit, as ISAM2 making every extra update until the loop's keys stop moving, with fewer
+    updates."""
+    rng = np.random.default_rng(8)
+    g = PoseGraph(_cfg())
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
+    params.relinearizeSkip = 1
+    params.enablePartialRelinearizationCheck = True
+    ref = gtsam.ISAM2(params)
+    made = {"graph": 0, "plain": 0}
+    update = g._update
+
+    def counted(*args: object) -> None:
+        made["graph"] += 1
+        update(*args)  # type: ignore[arg-type]
+
+    g._update = counted  # type: ignore[method-assign]
+    g.add_prior(0, gtsam.Pose2())
+    g.optimize()
+    factors = gtsam.NonlinearFactorGraph()
+    factors.push_back(g._graph)
+    values = gtsam.Values()
+    values.insert(0, gtsam.Pose2())
+    ref.update(factors, values)
+    for k, leg, loops in _drifting_graph_steps(rng, 250):
+        g.add_odometry(k - 1, k, leg, 0.5)
+        for i, m in loops:
+            g.add_loop(i, k, m, None)
+        factors = gtsam.NonlinearFactorGraph()
+        for f in range(g._graph.size() - 1 - len(loops), g._graph.size()):
+            factors.push_back(g._graph.at(f))
+        values = gtsam.Values()
+        values.insert(k, g._new_values.atPose2(k))
+        g.optimize()
+        ref.update(factors, values)
+        made["plain"] += 1
+        if loops:
+            watch = sorted({k, *(i for i, _ in loops)})
+            prev = [ref.calculateEstimatePose2(j) for j in watch]
+            for _ in range(ISAM2_MAX_EXTRA_UPDATES):
+                ref.update()
+                made["plain"] += 1
+                cur = [ref.calculateEstimatePose2(j) for j in watch]
+                if _max_step(prev, cur) < ISAM2_CONVERGED_STEP:
+                    break
+                prev = cur
+        assert g._isam is not None
+        mine = gtsam.utilities.extractPose2(g._isam.calculateEstimate())
+        np.testing.assert_array_equal(mine, gtsam.utilities.extractPose2(ref.calculateEstimate()))
+    assert made["graph"] < made["plain"]
+
+
+def test_a_key_added_by_odometry_alone_is_predicted_without_an_optimisation() -> None:
+    """The covariance of a new key relative to any earlier one is carried through its
+    odometry factor (first order): within a percent of the optimiser's after the update,
+    and no update is made for it. ``catch_up`` waits for a factor that can move the poses
+    already estimated; a loop (or a second odometry factor) is one."""
+    truth = square_path(laps=2)
+    rng = np.random.default_rng(4)
+    legs = noisy_legs(truth, rng, sxy=0.05, sth=0.03)
+    loops = [(j - 16, j, truth[j - 16].between(truth[j])) for j in range(16, 30, 4)]
+    for optimizer in ("isam2", "batch"):
+        g = build(_cfg(optimizer=optimizer), legs[:30], loops)
+        leg_cov = np.diag([4e-4, 9e-4, 1e-4])
+        g.add_odometry(30, 31, legs[30], STEP_M, covariance=leg_cov)
+        guess = g.pose(30).compose(legs[30])
+        predicted = {i: g.between_covariance(i, 31) for i in (30, 29, 14, 0)}
+        g.catch_up()
+        assert g._dirty and g.pose(31).equals(guess, 1e-12)  # nothing optimised yet
+        g.optimize()
+        for i, cov in predicted.items():
+            after = g.between_covariance(i, 31)
+            np.testing.assert_allclose(cov, after, rtol=0.01, atol=1e-9 * np.abs(after).max())
+        # Right after the leg, the uncertainty relative to the departure is the leg's own.
+        g.add_odometry(31, 32, legs[31], STEP_M, covariance=leg_cov)
+        want = g._predicted[32][2]
+        np.testing.assert_allclose(g.between_covariance(31, 32), want, rtol=1e-12)
+        g.add_loop(16, 32, truth[16].between(truth[32]), None)  # a loop: catch up optimises
+        g.catch_up()
+        assert not g._dirty
+
+
+def test_a_chain_of_new_keys_or_a_loop_is_optimised_before_a_prediction() -> None:
+    """Only the first of two new keys in a row is predicted by propagation; the second, or
+    any key while a loop waits, is read from the optimised graph."""
+    truth = square_path(laps=1)
+    legs = noisy_legs(truth, np.random.default_rng(9), sxy=0.05, sth=0.03)
+    g = build(_cfg(), legs[:10], [])
+    g.add_odometry(10, 11, legs[10], STEP_M)
+    g.add_odometry(11, 12, legs[11], STEP_M)
+    g.between_covariance(10, 12)
+    assert not g._dirty
+    g.add_odometry(12, 13, legs[12], STEP_M)
+    g.add_loop(0, 12, truth[0].between(truth[12]), None)
+    g.between_covariance(12, 13)
+    assert not g._dirty

@@ -266,12 +266,13 @@ class FrontEnd:
         """Register arrival ``key``'s scan (``points`` (n, 2), its robot frame) by ICP with
         the scans of earlier arrivals, ``(their key, their prepared scan)``, each from the
         graph's prediction; each registration that passes ICP's checks and
-        :meth:`verify` adds a robust factor (floored by :attr:`icp_floor`). The graph is
-        optimised before each registration, so its prediction includes every factor so far
-        (those of the registrations before it too). Returns how many factors were added."""
+        :meth:`verify` adds a robust factor (floored by :attr:`icp_floor`). The graph catches
+        up before each registration (:meth:`PoseGraph.catch_up`), so its prediction includes
+        every factor so far (those of the registrations before it too). Returns how many
+        factors were added."""
         added = 0
         for k, ref in references:
-            graph.optimize()  # every factor so far, this loop's included
+            graph.catch_up()  # every factor so far, this loop's included
             found = self.register(points, ref, graph.between(k, key))
             if found is None:
                 continue

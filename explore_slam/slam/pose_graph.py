@@ -104,10 +104,10 @@ class PoseGraph:
     Typical use at each decision step::
 
         graph.add_odometry(k - 1, k, odom_leg, distance_m)
-        graph.optimize()
+        # (no optimize needed yet: k is predicted through its odometry factor, catch_up())
         window = window_from_covariance(graph.between_covariance(ref, k), cfg)  # scan_match
         graph.add_loop(ref, k, measured, covariance)   # if the match is ok
-        graph.optimize()
+        graph.optimize()                               # the leg and the loop in one update
         corrected = graph.between(ref, k)              # the paper's Edge+ (sec. 4.2)
     """
 
@@ -121,9 +121,24 @@ class PoseGraph:
         ISAM2 alone when asked (:meth:`pose`), and the whole estimate only when all of it is
         (:meth:`_current`), so an update costs what it changes, not the size of the graph."""
         self._fresh: dict[int, gtsam.Pose2] = {}  # keys read from ISAM2 while _stale
+        self._lin = np.zeros((0, 3))
+        """ISAM2's linearisation point of keys ``0 .. len - 1``, rows ``[x, y, theta]``, as
+        of the last :meth:`_step_rows`; an update moves it only at the keys it marks, which
+        :attr:`_marked` collects until then (:meth:`pose_array`)."""
+        self._marked: set[int] = set()
+        self._steps: np.ndarray | None = None
+        """ISAM2's Gauss-Newton step of every key, rows as :attr:`_lin`'s, or None when an
+        update has been made since it was read."""
         self._new_factors = gtsam.NonlinearFactorGraph()  # since the last optimize()
+        self._predicted: dict[int, tuple[int, gtsam.Pose2, np.ndarray]] = {}
+        """Keys added since the last optimize() by odometry alone: ``j -> (i, measured,
+        covariance)`` of the factor that made them (:meth:`catch_up`)."""
+        self._moving = False
+        """A factor added since the last optimize() may move poses already estimated (any
+        but the odometry factor that adds a new key)."""
         self._new_values = gtsam.Values()
         self._keys: set[int] = set()
+        self._span = (0, -1)  # the smallest and the largest key
         self._loops: list[tuple[int, int]] = []
         self._loop_factors: list[
             tuple[
@@ -144,6 +159,10 @@ class PoseGraph:
             params = gtsam.ISAM2Params()
             params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
             params.relinearizeSkip = 1
+            # Look for poses to relinearise only in the part of the tree an update reaches,
+            # where a step can have grown past the threshold: what a new factor cannot move
+            # is not looked at again, so an update does not cost the size of the graph.
+            params.enablePartialRelinearizationCheck = True
             self._isam = gtsam.ISAM2(params)
 
     # ------------------------------------------------------------------ factors
@@ -196,10 +215,16 @@ class PoseGraph:
             floor = np.array(
                 [c.odom_sigma_xy_floor_m, c.odom_sigma_xy_floor_m, c.odom_sigma_theta_floor_rad]
             )
-        noise = gtsam.noiseModel.Gaussian.Covariance(floor_covariance(cov, floor))
-        self._add_factor(gtsam.BetweenFactorPose2(i, j, measured, noise))
-        if j not in self._keys:
+        full = floor_covariance(cov, floor)
+        noise = gtsam.noiseModel.Gaussian.Covariance(full)
+        new = j not in self._keys
+        self._add_factor(gtsam.BetweenFactorPose2(i, j, measured, noise), moving=not new)
+        if new:
             self._insert(j, self.pose(i).compose(measured))
+            if i not in self._predicted:
+                self._predicted[j] = (i, measured, full)
+            else:  # a chain of new keys: predicted only as far as the first
+                self._moving = True
 
     def add_loop(
         self,
@@ -251,14 +276,16 @@ class PoseGraph:
         if not self._has_prior:
             raise ValueError("the pose graph needs a prior (add_prior) before optimize()")
         if self._isam is not None:
-            self._isam.update(self._new_factors, self._new_values)
+            self._update(self._new_factors, self._new_values)
             if self._loop_keys:
                 # Convergence is watched at the loop factors' keys, where the correction is
                 # largest, so the check costs the same however large the graph is.
                 watch = sorted(self._loop_keys)
                 prev = self._watched(watch)
                 for _ in range(ISAM2_MAX_EXTRA_UPDATES):
-                    self._isam.update()
+                    if self._converged():  # (the steps read are kept for pose_array())
+                        break
+                    self._update()
                     cur = self._watched(watch)
                     if _max_step(prev, cur) < ISAM2_CONVERGED_STEP:
                         break
@@ -273,6 +300,8 @@ class PoseGraph:
             ).optimize()
         self._new_factors = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
+        self._predicted.clear()
+        self._moving = False
         self._loop_keys.clear()
         self._dirty = False
         self._cov_cache.clear()
@@ -309,9 +338,23 @@ class PoseGraph:
 
     def pose_array(self) -> np.ndarray:
         """(n, 3) ``[x, y, theta]`` of every key's estimate, row ``k`` for key ``k`` (keys are
-        0 .. n-1 as the strategies number arrivals); one call into GTSAM, no Python loop."""
-        arr = np.asarray(gtsam.utilities.extractPose2(self._current()), dtype=float)
-        return arr.reshape(-1, 3)
+        0 .. n-1 as the strategies number arrivals); a new array the caller may change.
+
+        With ISAM2 the estimate is not rebuilt as a whole (``gtsam.Values`` of every key)
+        after each update: a key's estimate is its linearisation point moved by its
+        Gauss-Newton step (``retract``), so the steps are read as one vector, the points are
+        kept and re-read only at the keys an update marked, and the retraction is done for
+        every row at once (:func:`retract_rows`). The same estimate to rounding, at a few
+        times less cost than the whole ``Values``.
+        """
+        if self._isam is None or not self._contiguous():
+            arr = np.asarray(gtsam.utilities.extractPose2(self._current()), dtype=float)
+            return arr.reshape(-1, 3)
+        est = retract_rows(self._lin_rows(), self._step_rows())
+        if self._new_values.size():  # added since the last optimize(): their first guesses
+            extra = np.asarray(gtsam.utilities.extractPose2(self._new_values), dtype=float)
+            est = np.vstack([est, extra.reshape(-1, 3)])
+        return est
 
     def poses(self) -> dict[int, gtsam.Pose2]:
         """Every key's estimate, in key order."""
@@ -348,13 +391,31 @@ class PoseGraph:
     def between_covariance(self, i: int, j: int) -> np.ndarray:
         """Covariance (3, 3) of :meth:`between` ``(i, j)`` in the tangent space at pose ``j``
         (frame ``j``), from the joint marginal of ``i`` and ``j``: the uncertainty of where the
-        robot is relative to node ``i``, which is what sizes a scan-match window."""
+        robot is relative to node ``i``, which is what sizes a scan-match window. Runs
+        :meth:`optimize` first if factors were added since, unless ``j`` is a key the last
+        of them added by odometry alone (:meth:`catch_up`): then the joint marginal of ``i``
+        and the odometry's base is carried through that factor."""
         for k in (i, j):
             if k not in self._keys:
                 raise KeyError(f"unknown pose key {k}")
-        self.optimize()
         if i == j:
             return np.zeros((3, 3))
+        made = self._predicted.get(j)
+        if made is not None and not self._moving and i not in self._predicted:
+            # ``j`` was added by odometry alone: no optimisation can change the estimates
+            # before it, and its covariance relative to ``i`` is that of its base, carried
+            # through the factor (first order, as the optimiser linearises it).
+            base, measured, noise = made
+            to_j = measured.inverse().AdjointMap()
+            before = self._joint_between(i, base) if base != i else np.zeros((3, 3))
+            out = to_j @ before @ to_j.T + noise
+            return np.asarray(0.5 * (out + out.T))
+        self.optimize()
+        return self._joint_between(i, j)
+
+    def _joint_between(self, i: int, j: int) -> np.ndarray:
+        """:meth:`between_covariance` of two keys the optimiser holds, from their joint
+        marginal as it stands."""
         keys = gtsam.KeyVector([i, j])
         if self._isam is not None:
             joint = self._isam.jointMarginalCovariance(keys)
@@ -367,6 +428,16 @@ class PoseGraph:
         jac = np.hstack([h1, h2])
         out = jac @ full @ jac.T
         return np.asarray(0.5 * (out + out.T))
+
+    def catch_up(self) -> None:
+        """:meth:`optimize`, unless every factor added since the last one is the odometry of
+        a new key: such a key's first guess is where the optimiser would put it (its one
+        factor is then exactly met), the estimates before it stay as they are, and
+        :meth:`between_covariance` carries the uncertainty through that factor. So a scan
+        match at an arrival is predicted without an optimisation of its own, and the
+        arrival's odometry goes into the graph with the first factor the match adds."""
+        if self._moving:
+            self.optimize()
 
     def keys(self) -> list[int]:
         """Every key, sorted."""
@@ -410,18 +481,76 @@ class PoseGraph:
         return float(self._graph.error(self._current()))
 
     # ---------------------------------------------------------------- internals
-    def _add_factor(self, factor: gtsam.NonlinearFactor) -> None:
+    def _add_factor(self, factor: gtsam.NonlinearFactor, moving: bool = True) -> None:
         self._graph.add(factor)
         self._new_factors.add(factor)
         self._dirty = True
+        self._moving = self._moving or moving
 
     def _insert(self, key: int, pose: gtsam.Pose2) -> None:
         self._keys.add(key)
+        lo, hi = self._span
+        self._span = (key, key) if len(self._keys) == 1 else (min(lo, key), max(hi, key))
         self._initial.insert(key, pose)
         if not self._stale:
             self._estimate.insert(key, pose)
         self._new_values.insert(key, pose)
         self._dirty = True
+
+    def _update(
+        self,
+        factors: gtsam.NonlinearFactorGraph | None = None,
+        values: gtsam.Values | None = None,
+    ) -> None:
+        """One ISAM2 update (with new factors and values, or none: one more Gauss-Newton
+        step), keeping the keys whose linearisation points it may have moved."""
+        assert self._isam is not None
+        if factors is None or values is None:
+            result = self._isam.update()
+        else:
+            result = self._isam.update(factors, values)
+        self._marked.update(result.getMarkedKeys())
+        self._steps = None
+
+    def _converged(self) -> bool:
+        """Whether another ISAM2 update without new factors would change nothing: it
+        relinearises only the keys whose Gauss-Newton step reaches the relinearisation
+        threshold, and with none there is nothing to re-eliminate."""
+        steps = self._step_rows()
+        return steps.size == 0 or float(np.abs(steps).max()) < ISAM2_RELINEARIZE_THRESHOLD
+
+    def _contiguous(self) -> bool:
+        """Whether the keys are ``0 .. n-1`` (as the strategies number arrivals) with those
+        added since the last optimize() last, so that ISAM2's steps can be read as rows by
+        key (:meth:`pose_array`)."""
+        if self._span != (0, len(self._keys) - 1):
+            return False
+        pending = self._new_values.keys()
+        return not pending or min(pending) == len(self._keys) - len(pending)
+
+    def _step_rows(self) -> np.ndarray:
+        """(n, 3) ISAM2's Gauss-Newton step of keys ``0 .. n-1`` (read once per update)."""
+        assert self._isam is not None
+        if self._steps is None:
+            n = int(self._isam.getLinearizationPoint().size())
+            vec = self._isam.getDelta().vector(list(range(n)))
+            self._steps = np.asarray(vec, dtype=float).reshape(n, 3)
+        return self._steps
+
+    def _lin_rows(self) -> np.ndarray:
+        """(n, 3) ISAM2's linearisation point of keys ``0 .. n-1``, re-read at the keys the
+        updates since the last call marked (the only ones whose points can have moved)."""
+        assert self._isam is not None
+        lin = self._isam.getLinearizationPoint()
+        n = int(lin.size())
+        old = len(self._lin)
+        if n != old:
+            self._lin = np.vstack([self._lin, np.zeros((n - old, 3))])
+        for k in self._marked:
+            p = lin.atPose2(k)
+            self._lin[k] = (p.x(), p.y(), p.theta())
+        self._marked.clear()
+        return self._lin
 
     def _watched(self, keys: list[int]) -> list[gtsam.Pose2]:
         assert self._isam is not None
@@ -431,6 +560,24 @@ class PoseGraph:
         if self._marginals is None:
             self._marginals = gtsam.Marginals(self._graph, self._current())
         return self._marginals
+
+
+def retract_rows(points: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """``Pose2.retract`` row by row, vectorised: each pose of ``points`` (n, 3: x, y, theta)
+    moved by its tangent-space step of ``steps`` (n, 3: x, y in the pose's frame, then
+    heading), through ``Pose2.Expmap`` as GTSAM's retraction does."""
+    vx, vy, w = steps[:, 0], steps[:, 1], steps[:, 2]
+    small = np.abs(w) < 1e-10
+    sw, cw = np.sin(w), np.cos(w)
+    safe = np.where(small, 1.0, w)
+    ex = np.where(small, vx, (sw * vx - (1.0 - cw) * vy) / safe)
+    ey = np.where(small, vy, ((1.0 - cw) * vx + sw * vy) / safe)
+    c, s = np.cos(points[:, 2]), np.sin(points[:, 2])
+    out = np.empty_like(points)
+    out[:, 0] = points[:, 0] + c * ex - s * ey
+    out[:, 1] = points[:, 1] + s * ex + c * ey
+    out[:, 2] = np.arctan2(s * cw + c * sw, c * cw - s * sw)
+    return out
 
 
 def _max_step(a: list[gtsam.Pose2], b: list[gtsam.Pose2]) -> float:

@@ -260,7 +260,6 @@ class LocalTreeStrategy(Strategy):
                 self.tree.add_edge_plus(self.current, node, distance_m)
             if pending.kind == DOWN:
                 self.previous = self.current
-                self._optimize()
                 self._visit_new(node, key, scan, info)
                 info.kind = "new"
             else:
@@ -353,6 +352,9 @@ class LocalTreeStrategy(Strategy):
         if self.cfg.slam.matching and key > 0:
             matched |= {self.key_node[i] for i in self.graph.loop_partners(key)}
             self._register_neighbours(key, scan, info, matched)
+        # The leg's odometry went into the graph with the first match that added a factor
+        # (the matches are predicted without it, PoseGraph.catch_up); with none, it goes now.
+        self._optimize()
         self._register_children(node, info)
 
     def _cross_check_maps(self, node: int) -> set[int]:

@@ -404,7 +404,6 @@ class ShortestFrontierStrategy(Strategy):
         )
         added = 0
         if s.icp and s.neighbour_matches > 0:
-            graph.optimize()
             refs = [(k, self._ref(k)) for k in self.neighbours(key)]
             added = self.frontend.register_with(graph, key, scan.points(), refs)
         graph.optimize()
