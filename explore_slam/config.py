@@ -260,7 +260,12 @@ class ExplorerConfig(_Section):
     against a decision that does not end, beside the step budget)."""
     stop_distance_m: float = Field(0.01, ge=0.0)
     """A leg stops short when the stretch ahead would bring the robot's disc within this of a
-    return of the latest scan along it (the local planner's guard), metres."""
+    return of the latest scan along it (the local planner's guard), metres; widened by
+    ``stop_sigmas``."""
+    stop_sigmas: float = Field(3.0, ge=0.0)
+    """The guard is widened by this many standard deviations of the odometry's position
+    error over the stretch ahead (the ``motion`` model's noise: the robot drives a stretch
+    blind, and may go that much further than commanded); 0 widens it by nothing."""
     slide_m: float = Field(0.1, ge=0.0)
     """A leg whose first stretch the guard refuses where the leg before it was refused too
     (the robot has not moved since) is tried with that stretch's end moved sideways, in steps

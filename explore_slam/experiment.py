@@ -202,6 +202,7 @@ def run(
         cfg.explorer,
         [metrics, *(observers or [])],
         robot_radius_m=cfg.motion.robot_radius_m,
+        motion=cfg.motion,
     )
     outcome = explorer.run()
 

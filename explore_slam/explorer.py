@@ -12,7 +12,10 @@ Driving is guarded as a robot's local planner guards it: the robot scans every
 ``explorer.trail_scan_m`` along a leg and, before each stretch, checks the stretch against
 the latest scan (the scan is taken at the true pose, so in the robot's own frame it is exact
 whatever the drift of the estimate). A stretch that would bring the robot's disc within
-``explorer.stop_distance_m`` of a return stops the leg there; the strategy then decides again
+``explorer.stop_distance_m`` of a return, widened by ``explorer.stop_sigmas`` standard
+deviations of the odometry's position error over the stretch (the motion model's: the robot
+drives a stretch blind, and over a metre its noise alone can carry it a few centimetres
+further than commanded), stops the leg there; the strategy then decides again
 from where the robot stands, with what that scan showed. A leg refused before it has moved,
 when the leg before it was refused there too, is tried with its first stretch's end slid
 sideways (up to ``explorer.slide_m``, the nearest offset first): deciding again did not
@@ -35,9 +38,10 @@ from typing import Any, Protocol
 import gtsam
 import numpy as np
 
-from explore_slam.config import ExplorerConfig
+from explore_slam.config import ExplorerConfig, MotionConfig
 from explore_slam.sim.lidar import Scan
 from explore_slam.sim.robot import MoveResult
+from explore_slam.slam.odometry import leg_covariance
 from explore_slam.strategies.base import DONE, Arrival, Decision, Strategy
 
 log = logging.getLogger(__name__)
@@ -124,8 +128,12 @@ class Explorer:
         config: ExplorerConfig,
         observers: list[Observer] | None = None,
         robot_radius_m: float = 0.2,
+        motion: MotionConfig | None = None,
     ):
         self.strategy = strategy
+        self.motion = motion
+        """The odometry's motion model, whose noise widens the guard (:meth:`_reach`); None
+        guards with the radius and ``stop_distance_m`` alone."""
         self.body = body
         self.config = config
         self.observers = list(observers or [])
@@ -240,10 +248,11 @@ class Explorer:
                 f = k / n
                 target = gtsam.Pose2(x0 + f * dx, y0 + f * dy, heading)
                 u = est.between(target)
-                if last is not None and blocked_by(last, (u.x(), u.y()), reach):
+                spread = self._spread(u)
+                if last is not None and blocked_by(last, (u.x(), u.y()), reach, spread):
                     slid = None
                     if self._refused and not passed:  # refused here again: slide
-                        slid = slide(last, u, reach, self.config.slide_m)
+                        slid = slide(last, u, reach, self.config.slide_m, spread)
                     if slid is None:
                         blocked = True
                         break
@@ -273,16 +282,35 @@ class Explorer:
         self._refused = blocked and not passed
         return total, dist, contact, trail, blocked, self.body.sense()
 
+    def _spread(self, u: gtsam.Pose2) -> np.ndarray | None:
+        """The guard's allowance for the odometry's noise over the stretch ``u`` (robot
+        frame): the covariance (2, 2) of the position error at its end
+        (:func:`~explore_slam.slam.odometry.leg_covariance`), in the robot's frame, scaled by
+        ``stop_sigmas`` squared; None without a motion model or with ``stop_sigmas`` 0."""
+        if self.motion is None or self.config.stop_sigmas <= 0.0:
+            return None
+        cov = leg_covariance(gtsam.Pose2(), np.array([[u.x(), u.y()]]), self.motion)[:2, :2]
+        heading = math.atan2(u.y(), u.x())  # leg_covariance's x, y: the arrival's frame
+        c, s = math.cos(heading), math.sin(heading)
+        rot = np.array([[c, -s], [s, c]])
+        return np.asarray(self.config.stop_sigmas**2 * (rot @ cov @ rot.T))
+
 
 #: Offsets :func:`slide` tries on either side, each a fraction of ``explorer.slide_m``.
 SLIDE_STEPS = 5
 
 
-def slide(scan: Scan, u: gtsam.Pose2, reach_m: float, slide_m: float) -> gtsam.Pose2 | None:
+def slide(
+    scan: Scan,
+    u: gtsam.Pose2,
+    reach_m: float,
+    slide_m: float,
+    spread: np.ndarray | None = None,
+) -> gtsam.Pose2 | None:
     """The stretch ``u`` (robot frame of ``scan``) with its end moved sideways by the
     smallest offset, ``slide_m / SLIDE_STEPS`` at a time and left before right, that
-    :func:`blocked_by` passes; None when none up to ``slide_m`` does (or ``u`` has no
-    length)."""
+    :func:`blocked_by` passes (with ``reach_m`` and ``spread``); None when none up to
+    ``slide_m`` does (or ``u`` has no length)."""
     length = math.hypot(u.x(), u.y())
     if slide_m <= 0.0 or length < 1e-9:
         return None
@@ -291,16 +319,28 @@ def slide(scan: Scan, u: gtsam.Pose2, reach_m: float, slide_m: float) -> gtsam.P
         for side in (1.0, -1.0):
             off = side * slide_m * k / SLIDE_STEPS
             end = (u.x() + off * nx, u.y() + off * ny)
-            if not blocked_by(scan, end, reach_m):
+            if not blocked_by(scan, end, reach_m, spread):
                 return gtsam.Pose2(end[0], end[1], u.theta())
     return None
 
 
-def blocked_by(scan: Scan, stretch_xy: tuple[float, float], reach_m: float) -> bool:
+def blocked_by(
+    scan: Scan,
+    stretch_xy: tuple[float, float],
+    reach_m: float,
+    spread: np.ndarray | None = None,
+) -> bool:
     """Whether driving straight from the scan's pose to ``stretch_xy`` (metres, in the frame of
     the scan) brings the robot's centre within ``reach_m`` of a return, and at least a
     centimetre nearer to it than it stands: the swept disc would touch what the scan sees. A
-    stretch along a wall the robot stands beside is not blocked by it."""
+    stretch along a wall the robot stands beside is not blocked by it.
+
+    ``spread`` (2, 2, metres squared, the scan's frame): how far the robot may stray from the
+    stretch by its end (a covariance, scaled to the allowance wanted). The reach toward a
+    return then grows by the spread's extent in that return's direction, in proportion to
+    how far along the stretch the return is nearest (the robot strays as it drives): a wall
+    ahead is kept at the reach plus the error along the stretch, one beside it at the reach
+    plus the smaller error across."""
     pts = scan.points()
     if len(pts) == 0:
         return False
@@ -309,6 +349,12 @@ def blocked_by(scan: Scan, stretch_xy: tuple[float, float], reach_m: float) -> b
     if length2 < 1e-12:
         return False
     t = np.clip(pts @ end / length2, 0.0, 1.0)
-    d = np.hypot(*(pts - t[:, None] * end).T)
+    off = pts - t[:, None] * end
+    d = np.hypot(*off.T)
     d0 = np.hypot(pts[:, 0], pts[:, 1])
-    return bool(np.any((d < reach_m) & (d < d0 - 0.01)))
+    reach = np.full(len(pts), reach_m)
+    if spread is not None:
+        n = off / np.maximum(d, 1e-9)[:, None]
+        extent2 = np.einsum("ni,ij,nj->n", n, np.asarray(spread, dtype=float), n)
+        reach = reach + np.sqrt(np.maximum(t * extent2, 0.0))
+    return bool(np.any((d < reach) & (d < d0 - 0.01)))

@@ -161,3 +161,67 @@ def test_each_scan_along_a_leg_is_handed_to_the_strategy_as_it_is_taken() -> Non
     seen.clear()
     _, _, _, trail, _, _ = explorer._drive(leg, sim.sense())
     assert trail == [] and seen == [] and explorer._odometry_s == 0.0
+
+
+def _wall_ahead_world() -> World:
+    """A 6 m x 3 m room at 5 cm cells with a wall across it at x = 3.0-3.05 m."""
+    occ = np.zeros((60, 120), dtype=bool)
+    occ[[0, -1], :] = occ[:, [0, -1]] = True
+    occ[:, 60] = True
+    return World("wall ahead", occ, 0.05, (0.0, 0.0))
+
+
+def _drive_at_the_wall(motion: MotionConfig | None, seed: int) -> Simulation:
+    """A leg planned 2 m through the wall (a map that has the wall wrong), whose first
+    stretch of a metre ends 1.5 cm beyond the guard's reach of it, driven with the
+    odometry's translation noise; the explorer knows the model when ``motion`` is given."""
+    sim = Simulation(
+        _wall_ahead_world(),
+        gtsam.Pose2(3.0 - REACH - 0.015 - 1.0, 1.5, 0.0),
+        SensorConfig(range_sigma_m=0.0),
+        NOISY,
+        np.random.default_rng(seed),
+    )
+    strategy = SimpleNamespace(wants_trail=False)
+    explorer = Explorer(strategy, sim, ExplorerConfig(), motion=motion)  # type: ignore[arg-type]
+    leg = Decision(
+        DOWN, waypoints=np.array([[0.0, 0.0], [2.0, 0.0]]), departure=gtsam.Pose2(), target=1
+    )
+    _, _, contact, _, blocked, _ = explorer._drive(leg, sim.sense())
+    assert blocked or contact
+    return sim
+
+
+NOISY = MotionConfig(alpha1=0.0, alpha2=0.0, alpha3=0.002, alpha4=0.0)
+
+
+def test_the_guard_widens_by_the_odometry_noise_and_the_robot_stops_short_of_the_wall() -> None:
+    # The guard lets a stretch end a centimetre from what the scan shows; over a metre the
+    # odometry's noise alone carries the robot a few centimetres further than commanded, so
+    # a guard that ignores it touches the wall on some legs. Widened by three standard
+    # deviations of that noise along the stretch, it refuses the stretch and no leg touches.
+    plain = [_drive_at_the_wall(None, seed) for seed in range(30)]
+    assert sum(sim.contacts for sim in plain) > 0
+    for seed in range(30):
+        sim = _drive_at_the_wall(NOISY, seed)
+        assert sim.contacts == 0 and sim.true_pose.x() == pytest.approx(3.0 - REACH - 1.015)
+
+
+def test_the_noise_allowance_is_along_the_stretch_not_across_it() -> None:
+    # The default odometry strays along a stretch (its translation noise) far more than
+    # across it: a wall ahead is kept at the reach plus the error along, while a stretch
+    # along a wall beside the robot is not refused for the error it does not have across.
+    sim = _door_sim(gtsam.Pose2(0.6, 1.45, 0.0))
+    explorer = Explorer(
+        SimpleNamespace(wants_trail=False), sim, ExplorerConfig(), motion=MotionConfig()
+    )  # type: ignore[arg-type]
+    spread = explorer._spread(gtsam.Pose2(1.0, 0.0, 0.0))
+    assert spread is not None
+    along, across = math.sqrt(spread[0, 0]), math.sqrt(spread[1, 1])
+    assert along > 3 * across and along > 0.03
+    beside = _wall_scan(REACH + across + 0.01)
+    assert not blocked_by(beside, (1.0, 0.0), REACH, spread)
+    ahead = _wall_scan(1.0 + REACH + 0.5 * along)  # a wall across: rotate the one beside
+    ahead_scan = Scan(ahead.angles - math.pi / 2, ahead.ranges, ahead.hits, ahead.max_range)
+    assert not blocked_by(ahead_scan, (1.0, 0.0), REACH)
+    assert blocked_by(ahead_scan, (1.0, 0.0), REACH, spread)
