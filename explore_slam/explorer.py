@@ -132,7 +132,7 @@ class Explorer:
     ):
         self.strategy = strategy
         self.motion = motion
-        """The odometry's motion model, whose noise widens the guard (:meth:`_reach`); None
+        """The odometry's motion model, whose noise widens the guard (:meth:`_spread`); None
         guards with the radius and ``stop_distance_m`` alone."""
         self.body = body
         self.config = config
@@ -248,7 +248,7 @@ class Explorer:
                 f = k / n
                 target = gtsam.Pose2(x0 + f * dx, y0 + f * dy, heading)
                 u = est.between(target)
-                spread = self._spread(u)
+                spread = self._spread(u) if last is not None else None
                 if last is not None and blocked_by(last, (u.x(), u.y()), reach, spread):
                     slid = None
                     if self._refused and not passed:  # refused here again: slide
@@ -290,9 +290,8 @@ class Explorer:
         if self.motion is None or self.config.stop_sigmas <= 0.0:
             return None
         cov = leg_covariance(gtsam.Pose2(), np.array([[u.x(), u.y()]]), self.motion)[:2, :2]
-        heading = math.atan2(u.y(), u.x())  # leg_covariance's x, y: the arrival's frame
-        c, s = math.cos(heading), math.sin(heading)
-        rot = np.array([[c, -s], [s, c]])
+        # leg_covariance's x, y are in the arrival's frame, which faces along the stretch.
+        rot = gtsam.Rot2(math.atan2(u.y(), u.x())).matrix()
         return np.asarray(self.config.stop_sigmas**2 * (rot @ cov @ rot.T))
 
 
@@ -337,10 +336,10 @@ def blocked_by(
 
     ``spread`` (2, 2, metres squared, the scan's frame): how far the robot may stray from the
     stretch by its end (a covariance, scaled to the allowance wanted). The reach toward a
-    return then grows by the spread's extent in that return's direction, in proportion to
-    how far along the stretch the return is nearest (the robot strays as it drives): a wall
-    ahead is kept at the reach plus the error along the stretch, one beside it at the reach
-    plus the smaller error across."""
+    return then grows by the spread's extent in that return's direction, its square in
+    proportion to how far along the stretch the return is nearest (the robot strays as it
+    drives): a wall ahead is kept at the reach plus the error along the stretch, one beside
+    it at the reach plus the smaller error across."""
     pts = scan.points()
     if len(pts) == 0:
         return False

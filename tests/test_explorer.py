@@ -171,6 +171,10 @@ def _wall_ahead_world() -> World:
     return World("wall ahead", occ, 0.05, (0.0, 0.0))
 
 
+NOISY = MotionConfig(alpha1=0.0, alpha2=0.0, alpha3=0.002, alpha4=0.0)
+"""Translation noise alone, twice the default's."""
+
+
 def _drive_at_the_wall(motion: MotionConfig | None, seed: int) -> Simulation:
     """A leg planned 2 m through the wall (a map that has the wall wrong), whose first
     stretch of a metre ends 1.5 cm beyond the guard's reach of it, driven with the
@@ -190,9 +194,6 @@ def _drive_at_the_wall(motion: MotionConfig | None, seed: int) -> Simulation:
     _, _, contact, _, blocked, _ = explorer._drive(leg, sim.sense())
     assert blocked or contact
     return sim
-
-
-NOISY = MotionConfig(alpha1=0.0, alpha2=0.0, alpha3=0.002, alpha4=0.0)
 
 
 def test_the_guard_widens_by_the_odometry_noise_and_the_robot_stops_short_of_the_wall() -> None:

@@ -123,7 +123,7 @@ class PoseGraph:
         self._fresh: dict[int, gtsam.Pose2] = {}  # keys read from ISAM2 while _stale
         self._lin = np.zeros((0, 3))
         """ISAM2's linearisation point of keys ``0 .. len - 1``, rows ``[x, y, theta]``, as
-        of the last :meth:`_step_rows`; an update moves it only at the keys it marks, which
+        of the last :meth:`_lin_rows`; an update moves it only at the keys it marks, which
         :attr:`_marked` collects until then (:meth:`pose_array`)."""
         self._marked: set[int] = set()
         self._steps: np.ndarray | None = None
