@@ -12,6 +12,7 @@ is exhausted; the tree stays a tree; the run ends only when no unvisited node is
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -24,7 +25,9 @@ from explore_slam.config import parse_config
 from explore_slam.experiment import RunResult, run
 from explore_slam.explorer import Explorer, Observer, Step
 from explore_slam.frontier import frontier_cells
-from explore_slam.strategies.base import DONE, DOWN, UP, VIA, Strategy
+from explore_slam.grid import GridFrame, OccupancyGrid
+from explore_slam.sim.lidar import Lidar, Scan
+from explore_slam.strategies.base import DONE, DOWN, UP, VIA, Strategy, assemble
 from explore_slam.strategies.local_tree import LocalTreeStrategy, _rest_of, _visible_fraction
 from explore_slam.tree import NodeState
 from explore_slam.world import World
@@ -706,3 +709,60 @@ def test_a_leg_up_that_stopped_short_leaves_the_robot_at_the_node_it_left(
     assert rec.snaps[i + 1].node == rec.snaps[i].node != refused[0]
     assert res.status == "complete" and res.result["coverage"] >= MIN_COVERAGE
     _check_dfs(res, rec)
+
+
+class _OneScanMap(Strategy):
+    """A strategy whose whole map is one scan taken at the origin (for :meth:`path_on_map`)."""
+
+    name = "one scan"
+
+    def __init__(self, scan: Scan) -> None:
+        super().__init__()
+        self.cfg = parse_config({"noise": "off"})
+        self._scan = scan
+
+    def arrive(self, scan, odometry, distance_m, trail=()):  # type: ignore[no-untyped-def]
+        raise NotImplementedError
+
+    def arrival_estimates(self) -> list[gtsam.Pose2]:
+        return [gtsam.Pose2()]
+
+    def odometry_estimates(self) -> list[gtsam.Pose2]:
+        return [gtsam.Pose2()]
+
+    def final_map(self, frame: GridFrame, frame_pose: gtsam.Pose2) -> OccupancyGrid:
+        return assemble({0: self._scan}, [(0, gtsam.Pose2())], frame, frame_pose, self.cfg.grid)
+
+    @property
+    def n_nodes(self) -> int:
+        return 1
+
+
+def test_a_path_on_the_whole_map_keeps_off_what_the_arrival_scan_shows() -> None:
+    # The map's scan shows an open room; the robot's scan now shows a wall 1 m ahead of it,
+    # 6 m wide (a wall the map's scans placed elsewhere, say, and the guard just stopped at).
+    # Planned on the map alone the path to (2.5, 0) goes through that wall, so a leg the
+    # guard refused would be set out again; with the scan laid over the map it goes round.
+    res = 0.1
+    occ = np.zeros((100, 100), dtype=bool)
+    occ[[0, -1], :] = occ[:, [0, -1]] = True
+    open_room = World("open", occ, res, (-5.0, -5.0))
+    walled = occ.copy()
+    walled[20:80, 60:62] = True  # x in [1.0, 1.2), y in [-3, 3)
+    wall = World("wall", walled, res, (-5.0, -5.0))
+    strategy = _OneScanMap(Lidar(parse_config({}).sensor).scan(open_room, gtsam.Pose2(), None))
+    arrival = Lidar(strategy.cfg.sensor).scan(wall, gtsam.Pose2(), None)
+    here, goal = gtsam.Pose2(), (2.5, 0.0)
+
+    found = strategy.path_on_map(here, goal)
+    assert found is not None and found[1] == pytest.approx(2.5, abs=0.15)
+
+    found = strategy.path_on_map(here, goal, arrival)
+    assert found is not None
+    pts, length = found
+    assert length > 2 * math.hypot(1.0, 3.0)  # round an end of the wall
+    # No stretch of the path crosses the wall or comes within the robot's radius of it.
+    dense = np.vstack([np.linspace(a, b, 50) for a, b in itertools.pairwise(pts)])
+    wall_xy = (np.argwhere(walled & ~occ)[:, ::-1] + 0.5) * res - 5.0
+    gap = np.min(np.linalg.norm(dense[:, None, :] - wall_xy[None, :, :], axis=2))
+    assert gap >= strategy.cfg.motion.robot_radius_m

@@ -89,6 +89,18 @@ def integrate(grid: OccupancyGrid, pose: gtsam.Pose2, scan: Scan, config: GridCo
     grid.integrate_scan(pose, scan.angles, scan.ranges, scan.hits, config.hit_extension_m)
 
 
+def overlay(grid: OccupancyGrid, pose: gtsam.Pose2, scan: Scan, config: GridConfig) -> None:
+    """Lay the scan the robot has just taken at ``pose`` over a map of earlier ones: what it
+    shows occupied becomes certain, and the cells the map does not know take its evidence.
+    Obstacles right around the robot are then where its sensor sees them now, even where the
+    map's scans put them elsewhere or did not see them."""
+    now = OccupancyGrid.empty(grid.frame, config)
+    integrate(now, pose, scan, config)
+    grid.logodds[now.occupied_mask()] = config.l_max
+    unknown = ~grid.known_mask()
+    grid.logodds[unknown] += now.logodds[unknown]
+
+
 def assemble(
     scans: dict[int, Scan],
     placed: list[tuple[int, gtsam.Pose2]],
@@ -324,16 +336,23 @@ class Strategy(ABC):
         return check
 
     def path_on_map(
-        self, here: gtsam.Pose2, goal_xy: tuple[float, float]
+        self, here: gtsam.Pose2, goal_xy: tuple[float, float], scan: Scan | None = None
     ) -> tuple[np.ndarray, float] | None:
         """The shortest path from the robot (``here``) to ``goal_xy`` (estimate frame) on the
         whole estimated map, on the most cautious of the completion check's masks that
         reaches it (:func:`~explore_slam.completion.path_on_safest`): waypoints ``(m, 2)``
         in the estimate frame (the first is ``here``) and the length in metres, or None. For a
-        robot whose own windows show no way: the whole map is assembled for it."""
+        robot whose own windows show no way: the whole map is assembled for it.
+
+        ``scan``: the one taken at ``here``, laid over the map (:func:`overlay`). The map
+        holds the scans the strategy keeps (a node's first, say), so without it a path the
+        robot's guard has just refused, for what this scan shows, would be planned again."""
         frame, frame_pose = self.check_frame()
-        tri = self.final_map(frame, frame_pose).tristate()
+        grid = self.final_map(frame, frame_pose)
         inv = frame_pose.inverse()
+        if scan is not None:
+            overlay(grid, inv.compose(here), scan, self.cfg.grid)
+        tri = grid.tristate()
         ends = np.array([[here.x(), here.y()], goal_xy], dtype=float)
         rc = frame.xy_to_cell(transform_xy(inv, ends))
         if not frame.contains(rc).all():

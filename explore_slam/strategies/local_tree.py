@@ -74,6 +74,7 @@ from explore_slam.strategies.base import (
     Strategy,
     assemble,
     integrate,
+    overlay,
     timed,
 )
 from explore_slam.tree import FrontierTree, Node, NodeState, PredictedEdge, format_loop
@@ -1066,7 +1067,7 @@ class LocalTreeStrategy(Strategy):
                         return leap
                     if not self._pending_above(node):
                         continue  # what was left above is known now: look elsewhere
-                return self._up(node, parent, window, start, grid_est, here)
+                return self._up(node, parent, window, start, grid_est, here, scan)
             target = self._nearest_unvisited(here)
             if target is None:
                 onward = self._continue(info, here)
@@ -1085,7 +1086,7 @@ class LocalTreeStrategy(Strategy):
                 if path is not None:
                     return self._go(VIA, hop, path, grid_est, here)
                 if hop == parent:
-                    return self._up(node, parent, window, start, grid_est, here)
+                    return self._up(node, parent, window, start, grid_est, here, scan)
             self._retire(target, "no route to its parent", info)
 
     def _planning_window(
@@ -1119,11 +1120,7 @@ class LocalTreeStrategy(Strategy):
             frame = GridFrame.around(center, half, self.res)
             window = self.atlas.render_maps(maps, grid_est, frame)
         if scan is not None:
-            now = OccupancyGrid.empty(window.frame, self.cfg.grid)
-            integrate(now, robot_local, scan, self.cfg.grid)
-            window.logodds[now.occupied_mask()] = self.cfg.grid.l_max
-            unknown = ~window.known_mask()
-            window.logodds[unknown] += now.logodds[unknown]
+            overlay(window, robot_local, scan, self.cfg.grid)
         self.last_window, self.last_window_pose = window, grid_est
         return window
 
@@ -1200,10 +1197,11 @@ class LocalTreeStrategy(Strategy):
         start: tuple[float, float],
         grid_est: gtsam.Pose2,
         here: gtsam.Pose2,
+        scan: Scan | None = None,
     ) -> Decision:
         """Up to the parent: the shortest path in the window; after a leg from here that
-        stopped short, the shortest path on the whole map (:meth:`Strategy.path_on_map`);
-        else the leg down retraced."""
+        stopped short, the shortest path on the whole map with the arrival ``scan`` over it
+        (:meth:`Strategy.path_on_map`); else the leg down retraced."""
         parent_local = grid_est.between(self.node_estimate(parent))
         path = self._plan(window, start, (parent_local.x(), parent_local.y()))
         if path is not None:
@@ -1213,14 +1211,16 @@ class LocalTreeStrategy(Strategy):
         # After a leg from here that stopped short on the way the window knew, the whole map
         # may show another.
         found = (
-            self.path_on_map(here, (parent_est.x(), parent_est.y())) if self.stopped_short else None
+            self.path_on_map(here, (parent_est.x(), parent_est.y()), scan)
+            if self.stopped_short
+            else None
         )
         if found is not None:
             (pts, length), reason = found, "on the whole map"
         else:
             if leg is not None and len(leg) >= 2:
                 back = np.array([parent_est.transformFrom(gtsam.Point2(*p)) for p in leg[::-1]])
-                pts = self._retraced_from(back, here, window, start, grid_est)
+                pts = self._retraced_from(back, here, window, start, grid_est, scan)
             else:
                 pts = np.array([[here.x(), here.y()], [parent_est.x(), parent_est.y()]])
             length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
@@ -1242,6 +1242,7 @@ class LocalTreeStrategy(Strategy):
         window: OccupancyGrid,
         start: tuple[float, float],
         grid_est: gtsam.Pose2,
+        scan: Scan | None = None,
     ) -> np.ndarray:
         """Waypoints (estimate frame) from the robot along ``back`` (the leg down, reversed:
         ``(k, 2)`` from its end to the parent) to the parent.
@@ -1250,8 +1251,9 @@ class LocalTreeStrategy(Strategy):
         leg's end, and it goes back from there, not on to the end first. A robot farther
         than its radius from the leg (it never got there: a leg up that stopped short counts
         as arrived) first takes the shortest path in the window to the leg's nearest point;
-        with none there, the shortest path on the whole map to the parent
-        (:meth:`Strategy.path_on_map`); else straight on to the leg's second point."""
+        with none there, the shortest path on the whole map to the parent, the arrival
+        ``scan`` over it (:meth:`Strategy.path_on_map`); else straight on to the leg's second
+        point."""
         xy = np.array([here.x(), here.y()])
         near = self.cfg.motion.robot_radius_m
         rest, gap = _rest_of(back, xy, near)
@@ -1262,7 +1264,7 @@ class LocalTreeStrategy(Strategy):
         if path is not None:
             to = transform_xy(grid_est, path.waypoints_xy)
             return np.vstack([xy, to[1:], rest[1:]])
-        found = self.path_on_map(here, (float(back[-1, 0]), float(back[-1, 1])))
+        found = self.path_on_map(here, (float(back[-1, 0]), float(back[-1, 1])), scan)
         if found is not None:  # out of the window's reach: on the whole map, to the parent
             return found[0]
         return np.vstack([xy, back[1:]])
