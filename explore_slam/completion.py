@@ -50,6 +50,7 @@ from explore_slam.navigation import (
     extract_path,
     free_distance,
     goal_radii,
+    hop_reach_cells,
     simplify,
     traversable_mask,
 )
@@ -282,8 +283,11 @@ def check_completion(
     snap = START_SNAP_M / resolution
     approach: dict[int, tuple[tuple[int, int], str, float]] = {}
     dist = np.full(tri.shape, np.inf)
+    hop = hop_reach_cells(robot_radius_m, resolution)
     for tier, trav in safe_masks(tri, resolution, robot_radius_m, navigation, driven):
-        dist = distance_field(trav, robot_rc, snap_radius_cells=snap)
+        dist = distance_field(
+            trav, robot_rc, snap_radius_cells=snap, occupied=occupied, hop_reach_cells=hop
+        )
         todo = [j for j in keep if j not in approach]
         if not todo or not np.isfinite(dist).any():
             continue
@@ -400,8 +404,12 @@ def path_on_safest(
     the first is the start cell) and the length in cells, or None."""
     tri = np.asarray(tristate)
     snap = START_SNAP_M / resolution
+    occupied = tri == OCCUPIED
+    hop = hop_reach_cells(robot_radius_m, resolution)
     for _, trav in safe_masks(tri, resolution, robot_radius_m, navigation, driven):
-        dist = distance_field(trav, start_rc, snap_radius_cells=snap)
+        dist = distance_field(
+            trav, start_rc, snap_radius_cells=snap, occupied=occupied, hop_reach_cells=hop
+        )
         if not np.isfinite(dist[goal_rc]):
             continue
         cells = extract_path(dist, goal_rc)

@@ -251,12 +251,20 @@ def _dijkstra(
 
 
 def _snap_start(
-    traversable: np.ndarray, start: tuple[int, int], radius_cells: float
+    traversable: np.ndarray,
+    start: tuple[int, int],
+    radius_cells: float,
+    occupied: np.ndarray | None = None,
+    reach_cells: float = 0.0,
 ) -> tuple[tuple[int, int], float] | None:
     """The nearest traversable cell within ``radius_cells`` of ``start`` and its distance.
 
     Distances are between cell centres, in cells; ties go to the first cell in row-major
     order. ``start`` may lie outside the grid. ``None`` when there is no such cell.
+
+    With ``occupied`` (bool, the grid's shape), the nearest such cell the straight hop to
+    which is clear (:func:`_hop_clear`, ``reach_cells``) is taken first; only when the hop
+    to every one of them comes nearer to a wall than that, the nearest all the same.
     """
     rows, cols = traversable.shape
     sr, sc = int(start[0]), int(start[1])
@@ -273,10 +281,55 @@ def _snap_start(
     if rr.size == 0:
         return None
     d2 = (rr + r0 - sr) ** 2 + (cc + c0 - sc) ** 2
-    i = int(np.argmin(d2))
-    if d2[i] > radius_cells * radius_cells + _TIE_EPS:
+    within = np.flatnonzero(d2 <= radius_cells * radius_cells + _TIE_EPS)
+    if within.size == 0:
         return None
-    return (int(rr[i] + r0), int(cc[i] + c0)), math.sqrt(float(d2[i]))
+    nearest = within[np.argsort(d2[within], kind="stable")]
+    pick = int(nearest[0])
+    if occupied is not None:
+        occ = np.ascontiguousarray(occupied, dtype=np.bool_)
+        for i in nearest.tolist():
+            if _hop_clear(occ, sr, sc, int(rr[i] + r0), int(cc[i] + c0), float(reach_cells)):
+                pick = i
+                break
+    return (int(rr[pick] + r0), int(cc[pick] + c0)), math.sqrt(float(d2[pick]))
+
+
+@numba.njit(cache=True, nogil=True)
+def _hop_clear(occupied: np.ndarray, r0: int, c0: int, r1: int, c1: int, reach: float) -> bool:
+    """Whether the straight hop between the centres of cells ``(r0, c0)`` and ``(r1, c1)``
+    keeps the robot's centre ``reach`` cells or more from every occupied cell it comes any
+    nearer to: the motion guard's rule (``explorer.blocked_by``), on the map. A hop away
+    from a wall the robot stands too near is clear; one past a jamb's end is not.
+
+    The distance to an occupied cell is from its centre, less half a cell (as the masks
+    measure it, :func:`traversable_mask`)."""
+    rows, cols = occupied.shape
+    pad = int(math.ceil(reach)) + 1
+    lo_r, hi_r = max(0, min(r0, r1) - pad), min(rows, max(r0, r1) + pad + 1)
+    lo_c, hi_c = max(0, min(c0, c1) - pad), min(cols, max(c0, c1) + pad + 1)
+    dr, dc = float(r1 - r0), float(c1 - c0)
+    length2 = dr * dr + dc * dc
+    for r in range(lo_r, hi_r):
+        for c in range(lo_c, hi_c):
+            if not occupied[r, c]:
+                continue
+            pr, pc = float(r - r0), float(c - c0)
+            t = 0.0
+            if length2 > 0.0:
+                t = min(1.0, max(0.0, (pr * dr + pc * dc) / length2))
+            qr, qc = pr - t * dr, pc - t * dc
+            d = math.sqrt(qr * qr + qc * qc) - 0.5
+            if d < reach and d < math.sqrt(pr * pr + pc * pc) - 0.5 - 1e-9:
+                return False
+    return True
+
+
+def hop_reach_cells(robot_radius_m: float, resolution: float) -> float:
+    """How far, in cells, the hop off a start the masks do not pass must keep the robot's
+    centre from the walls it comes nearer to (:func:`_snap_start`): its radius and half a
+    cell diagonal (the least margin a plan keeps, as ``completion.tight_margin_m``)."""
+    return robot_radius_m / resolution + 1.0 / math.sqrt(2.0)
 
 
 def distance_field(
@@ -285,6 +338,8 @@ def distance_field(
     max_cost_cells: float = math.inf,
     *,
     snap_radius_cells: float = _DEFAULT_SNAP_CELLS,
+    occupied: np.ndarray | None = None,
+    hop_reach_cells: float = 0.0,
 ) -> np.ndarray:
     """Shortest 8-connected path lengths from ``start``, float64 ``(rows, cols)``, in cells.
 
@@ -296,13 +351,16 @@ def distance_field(
     If the start cell is not traversable (or outside the grid), the search starts from the
     nearest traversable cell within ``snap_radius_cells`` (``plan`` passes 1 m worth of
     cells, :data:`START_SNAP_M`) with that hop's straight-line length as its initial
-    distance; the start cell itself then stays ``inf``. With no such cell, all ``inf``.
+    distance; the start cell itself then stays ``inf``. With no such cell, all ``inf``. With
+    ``occupied`` (bool, the grid's shape) that cell is the nearest whose hop keeps
+    ``hop_reach_cells`` off the walls it comes nearer to, if one does (:func:`_snap_start`):
+    the robot's guard refuses a hop that grazes a jamb, and would refuse it at every step.
     """
     trav = np.ascontiguousarray(traversable, dtype=np.bool_)
     if trav.ndim != 2:
         raise ValueError(f"traversable must be 2-D, got shape {trav.shape}")
     dist = np.full(trav.shape, np.inf, dtype=np.float64)
-    snapped = _snap_start(trav, start, snap_radius_cells)
+    snapped = _snap_start(trav, start, snap_radius_cells, occupied, hop_reach_cells)
     if snapped is None:
         return dist
     (sr, sc), hop = snapped
@@ -664,8 +722,20 @@ def _field(
             raise ValueError(f"traversable shape {trav.shape} does not match grid {grid.shape}")
     sc = grid.frame.xy_to_cell(np.asarray(start_xy, dtype=float))[0]
     start_rc = (int(sc[0]), int(sc[1]))
-    dist = distance_field(trav, start_rc, snap_radius_cells=START_SNAP_M / grid.resolution)
+    dist = distance_field(
+        trav,
+        start_rc,
+        snap_radius_cells=START_SNAP_M / grid.resolution,
+        occupied=None if _passes(trav, start_rc) else grid.occupied_mask(),
+        hop_reach_cells=hop_reach_cells(robot_radius_m, grid.resolution),
+    )
     return trav, dist, start_rc
+
+
+def _passes(traversable: np.ndarray, rc: tuple[int, int]) -> bool:
+    """Whether cell ``rc`` lies in the grid and is traversable (no hop off it is needed)."""
+    rows, cols = traversable.shape
+    return 0 <= rc[0] < rows and 0 <= rc[1] < cols and bool(traversable[rc])
 
 
 def plan(

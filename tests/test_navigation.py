@@ -20,6 +20,7 @@ from explore_slam.navigation import (
     distance_field,
     extract_path,
     free_distance,
+    hop_reach_cells,
     nearest_reachable,
     plan,
     plan_many,
@@ -205,6 +206,86 @@ def test_distance_field_snaps_blocked_start(seed: int) -> None:
     assert_same_field(d, reference_field(trav, snapped) + hop)
     # nothing traversable within the snap radius: all inf
     assert np.isinf(distance_field(trav, start, snap_radius_cells=hop - 0.01)).all()
+
+
+def _jamb() -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """A wall along row 10 (columns 0 to 14) that ends at cell (10, 14), a robot 2 cells
+    above its end (0.15 m off it at 0.1 m cells: too near for any mask), and two cells a
+    mask passes: A = (8, 17), 5 cells off past the wall's end, and B = (18, 14), 6 cells
+    off straight up, away from the wall."""
+    occupied = np.zeros((30, 30), dtype=bool)
+    occupied[10, :15] = True
+    trav = np.zeros_like(occupied)
+    trav[8, 17] = trav[18, 14] = True
+    return trav, occupied, (12, 14)
+
+
+def test_the_hop_off_a_blocked_start_does_not_graze_a_jamb() -> None:
+    trav, occupied, start = _jamb()
+    reach = hop_reach_cells(0.2, 0.1)
+    assert reach == pytest.approx(2.0 + 1.0 / SQ2)
+    # Without the walls: the nearest cell, though the hop to it passes 0.7 cells from the
+    # wall's end (the guard, which keeps the disc off it, refuses that at every step).
+    d = distance_field(trav, start)
+    assert d[8, 17] == pytest.approx(5.0) and np.isinf(d[18, 14])
+    # With them: the hop away from the wall, the longer one.
+    d = distance_field(trav, start, occupied=occupied, hop_reach_cells=reach)
+    assert np.isinf(d[start]) and np.isinf(d[8, 17])
+    assert d[18, 14] == pytest.approx(6.0)
+    # A hop that grazes only within less than the reach is clear.
+    d = distance_field(trav, start, occupied=occupied, hop_reach_cells=0.6)
+    assert d[8, 17] == pytest.approx(5.0)
+    # Only a grazing hop: taken all the same (the guard may still slide past).
+    trav[18, 14] = False
+    d = distance_field(trav, start, occupied=occupied, hop_reach_cells=reach)
+    assert d[8, 17] == pytest.approx(5.0)
+
+
+def test_a_hop_along_a_wall_too_near_is_not_clear_and_one_away_is() -> None:
+    occupied = np.zeros((20, 40), dtype=bool)
+    occupied[5, :] = True
+    start = (7, 10)  # 1.5 cells off the wall
+    for goal, clear in (((7, 16), False), ((12, 10), True), ((11, 13), True), ((8, 16), False)):
+        trav = np.zeros_like(occupied)
+        trav[goal] = trav[17, 10] = True  # (17, 10): a clear hop, farther than the others
+        d = distance_field(trav, start, occupied=occupied, hop_reach_cells=2.7)
+        hop = math.dist(start, goal)
+        assert bool(d[goal] == pytest.approx(hop)) is clear, goal
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_a_clear_hop_comes_no_nearer_to_a_wall_within_reach(seed: int) -> None:
+    # Seeded random walls and masks: a clear hop taken is the nearest clear one, and sampled
+    # densely it comes no nearer than the reach to an occupied cell it approaches; every
+    # nearer candidate is not clear (checked the same way).
+    rng = np.random.default_rng(300 + seed)
+    occupied = rng.random((30, 30)) < 0.02
+    trav = (rng.random((30, 30)) < 0.3) & ~occupied
+    start = (15, 15)
+    trav[start] = False
+    occupied[14:17, 13] = True  # a wall beside the start: the nearest hops approach it
+    reach = 2.7
+    occ = np.argwhere(occupied).astype(float)
+
+    def clear(cell: tuple[int, int]) -> bool:
+        t = np.linspace(0.0, 1.0, 2001)[:, None]
+        line = np.asarray(start, float) + t * (np.asarray(cell, float) - start)
+        d = np.linalg.norm(line[:, None, :] - occ[None, :, :], axis=2) - 0.5
+        return bool(np.all((d.min(axis=0) >= reach - 1e-6) | (d.min(axis=0) >= d[0] - 1e-6)))
+
+    d = distance_field(trav, start, snap_radius_cells=8.0, occupied=occupied, hop_reach_cells=reach)
+    cand = sorted(
+        (math.dist(start, (int(r), int(c))), int(r), int(c))
+        for r, c in np.argwhere(trav)
+        if math.dist(start, (int(r), int(c))) <= 8.0
+    )
+    first_clear = next(((h, r, c) for h, r, c in cand if clear((r, c))), None)
+    assert first_clear is not None and first_clear != cand[0]  # (so the rule is tested)
+    h, r, c = first_clear
+    assert d[r, c] == pytest.approx(h)
+    for h2, r2, c2 in cand:
+        if h2 < h - 1e-9:
+            assert not np.isclose(d[r2, c2], h2)  # not snapped to: not clear, or farther
 
 
 def test_distance_field_start_outside_grid() -> None:

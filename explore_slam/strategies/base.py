@@ -120,6 +120,22 @@ def assemble(
     return grid
 
 
+def _within(frame: GridFrame, xy: np.ndarray, radius_cells: float) -> np.ndarray:
+    """Bool ``frame.shape``: the cells whose centres lie within ``radius_cells`` of a cell
+    holding one of the points ``xy`` ``(k, 2)`` (the frame's coordinates)."""
+    out = np.zeros(frame.shape, dtype=np.uint8)
+    rc = frame.xy_to_cell(xy)
+    rc = rc[frame.contains(rc)]
+    if len(rc) == 0:
+        return out.astype(bool)
+    out[rc[:, 0], rc[:, 1]] = 1
+    k = int(math.floor(radius_cells))
+    if k <= 0:
+        return out.astype(bool)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
+    return np.asarray(cv2.dilate(out, disc), dtype=bool)
+
+
 @dataclass(frozen=True)
 class FrontierCheck:
     """One completion check: its answer and the map it looked at."""
@@ -336,7 +352,11 @@ class Strategy(ABC):
         return check
 
     def path_on_map(
-        self, here: gtsam.Pose2, goal_xy: tuple[float, float], scan: Scan | None = None
+        self,
+        here: gtsam.Pose2,
+        goal_xy: tuple[float, float],
+        scan: Scan | None = None,
+        marks: np.ndarray | None = None,
     ) -> tuple[np.ndarray, float] | None:
         """The shortest path from the robot (``here``) to ``goal_xy`` (estimate frame) on the
         whole estimated map, on the most cautious of the completion check's masks that
@@ -344,19 +364,35 @@ class Strategy(ABC):
         in the estimate frame (the first is ``here``) and the length in metres, or None. For a
         robot whose own windows show no way: the whole map is assembled for it.
 
-        ``scan``: the one taken at ``here``, laid over the map (:func:`overlay`). The map
-        holds the scans the strategy keeps (a node's first, say), so without it a path the
-        robot's guard has just refused, for what this scan shows, would be planned again."""
+        The map holds the scans the strategy keeps (a node's first, say), so a path the
+        robot's guard has just refused, for what it sees, would be planned again unchanged.
+        So ``scan``, the one taken at ``here``, is laid over the map (:func:`overlay`), and
+        ``marks`` ``(k, 2)`` (estimate frame) are returns that stopped earlier legs, made
+        occupied. Near both, the ``driven`` tier is cut back to where the robot's disc clears
+        them: a leg's cells follow its departure's estimate, and a return seen from here is
+        where the obstacle is, so a trail that passes within a radius of one is misplaced."""
         frame, frame_pose = self.check_frame()
         grid = self.final_map(frame, frame_pose)
         inv = frame_pose.inverse()
+        seen = [np.zeros((0, 2))]
         if scan is not None:
-            overlay(grid, inv.compose(here), scan, self.cfg.grid)
+            local = inv.compose(here)
+            overlay(grid, local, scan, self.cfg.grid)
+            seen.append(transform_xy(local, scan.points()))
+        if marks is not None and len(marks):
+            at = frame.xy_to_cell(transform_xy(inv, np.asarray(marks, dtype=float)))
+            at = at[frame.contains(at)]
+            grid.logodds[at[:, 0], at[:, 1]] = self.cfg.grid.l_max
+            seen.append(transform_xy(inv, np.asarray(marks, dtype=float)))
         tri = grid.tristate()
         ends = np.array([[here.x(), here.y()], goal_xy], dtype=float)
         rc = frame.xy_to_cell(transform_xy(inv, ends))
         if not frame.contains(rc).all():
             return None
+        driven = self._driven_mask(frame, inv, self.arrival_estimates())
+        if driven is not None:
+            radius_cells = self.cfg.motion.robot_radius_m / frame.resolution
+            driven &= ~_within(frame, np.vstack(seen), radius_cells)
         found = path_on_safest(
             tri,
             frame.resolution,
@@ -364,7 +400,7 @@ class Strategy(ABC):
             (int(rc[1, 0]), int(rc[1, 1])),
             self.cfg.motion.robot_radius_m,
             self.cfg.navigation,
-            self._driven_mask(frame, inv, self.arrival_estimates()),
+            driven,
         )
         if found is None:
             return None

@@ -185,6 +185,10 @@ class LocalTreeStrategy(Strategy):
         self._local_half = config.sensor.max_range_m + 2 * self.res
         self._step = 0
         self._last_scan: Scan | None = None
+        self._stops: list[tuple[int, np.ndarray]] = []
+        """Each arrival after a leg that stopped short: its key and the returns its scan
+        shows near the robot (robot frame), where the guard stopped the leg
+        (:meth:`stop_marks`)."""
 
     # ------------------------------------------------------------ interface
     @property
@@ -257,6 +261,8 @@ class LocalTreeStrategy(Strategy):
                 # way from the node it left, and decides again from there.
                 node = self.current
             self.key_node.append(node)
+            if self.stopped_short:
+                self._note_stop(key, scan)
             if node != self.current:
                 self.tree.add_edge_plus(self.current, node, distance_m)
             if pending.kind == DOWN:
@@ -273,6 +279,27 @@ class LocalTreeStrategy(Strategy):
         self._step += 1
         self._last_scan = scan
         return decision, info
+
+    def _note_stop(self, key: int, scan: Scan) -> None:
+        """Keep the returns of a stop's scan that may have stopped the leg: those within a
+        stretch's length and two radii of the robot (the guard checks a stretch at a time,
+        ``explorer.trail_scan_m``; a whole leg without trail scans)."""
+        pts = scan.points()
+        every = self.cfg.explorer.trail_scan_m
+        if every > 0:
+            near = every + 2 * self.cfg.motion.robot_radius_m
+            pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= near]
+        if len(pts):
+            self._stops.append((key, pts))
+
+    def stop_marks(self) -> np.ndarray:
+        """The returns that stopped legs so far (:attr:`_stops`), ``(k, 2)`` in the estimate
+        frame at their arrivals' current estimates: what a path on the whole map keeps off
+        (:meth:`Strategy.path_on_map`), so that a way the guard refused is not set out on
+        again from elsewhere."""
+        if not self._stops:
+            return np.zeros((0, 2))
+        return np.vstack([transform_xy(self.graph.pose(k), pts) for k, pts in self._stops])
 
     @timed(SLAM)
     def _optimize(self) -> None:
@@ -1211,7 +1238,7 @@ class LocalTreeStrategy(Strategy):
         # After a leg from here that stopped short on the way the window knew, the whole map
         # may show another.
         found = (
-            self.path_on_map(here, (parent_est.x(), parent_est.y()), scan)
+            self.path_on_map(here, (parent_est.x(), parent_est.y()), scan, self.stop_marks())
             if self.stopped_short
             else None
         )
@@ -1264,7 +1291,8 @@ class LocalTreeStrategy(Strategy):
         if path is not None:
             to = transform_xy(grid_est, path.waypoints_xy)
             return np.vstack([xy, to[1:], rest[1:]])
-        found = self.path_on_map(here, (float(back[-1, 0]), float(back[-1, 1])), scan)
+        goal = (float(back[-1, 0]), float(back[-1, 1]))
+        found = self.path_on_map(here, goal, scan, self.stop_marks())
         if found is not None:  # out of the window's reach: on the whole map, to the parent
             return found[0]
         return np.vstack([xy, back[1:]])

@@ -67,12 +67,13 @@ import numpy as np
 from explore_slam.completion import known_space_mask
 from explore_slam.config import RunConfig
 from explore_slam.frontier import frontier_cells
-from explore_slam.grid import FREE, UNKNOWN, GridFrame, OccupancyGrid, accumulate_scan
+from explore_slam.grid import FREE, OCCUPIED, UNKNOWN, GridFrame, OccupancyGrid, accumulate_scan
 from explore_slam.navigation import (
     START_SNAP_M,
     distance_field,
     extract_path,
     goal_radii,
+    hop_reach_cells,
     reachable_goal,
     simplify,
     traversable_mask,
@@ -705,9 +706,13 @@ class ShortestFrontierStrategy(Strategy):
         start = frame.xy_to_cell(np.array([[here.x(), here.y()]]))[0] - off
         start_rc = (int(start[0]), int(start[1]))
         snap = START_SNAP_M / self.res
+        occupied = tri == OCCUPIED
+        hop = hop_reach_cells(self.cfg.motion.robot_radius_m, self.res)
         found = None
         for tier, nav_mask in self._tiers(tri):
-            field = distance_field(nav_mask, start_rc, snap_radius_cells=snap)
+            field = distance_field(
+                nav_mask, start_rc, snap_radius_cells=snap, occupied=occupied, hop_reach_cells=hop
+            )
             choice = self.select(sub_reps, field, free, blocked)
             if choice is not None:
                 found = (tier, nav_mask, field, choice)
