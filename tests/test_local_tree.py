@@ -766,3 +766,42 @@ def test_a_path_on_the_whole_map_keeps_off_what_the_arrival_scan_shows() -> None
     wall_xy = (np.argwhere(walled & ~occ)[:, ::-1] + 0.5) * res - 5.0
     gap = np.min(np.linalg.norm(dense[:, None, :] - wall_xy[None, :, :], axis=2))
     assert gap >= strategy.cfg.motion.robot_radius_m
+
+
+def _clearance(pts: np.ndarray, occupied: np.ndarray) -> float:
+    """The least distance from a path (waypoints ``(m, 2)``) to the centre of an occupied
+    cell of a 10 m world at 0.1 m cells centred on the origin."""
+    dense = np.vstack([np.linspace(a, b, 50) for a, b in itertools.pairwise(pts)])
+    cells = (np.argwhere(occupied)[:, ::-1] + 0.5) * 0.1 - 5.0
+    return float(np.min(np.linalg.norm(dense[:, None, :] - cells[None, :, :], axis=2)))
+
+
+@pytest.mark.parametrize("seen", ["arrival scan", "marks"])
+def test_a_trail_through_a_gap_the_robot_does_not_fit_is_not_planned_on(seen: str) -> None:
+    # The robot's legs passed (by their departures' estimates) through what its scan now
+    # shows as a gap of 0.3 m in a wall 1 m ahead, across the whole room: the trail is
+    # misplaced, for the robot's disc does not fit there. On the map's scan alone the path
+    # follows it; once the wall is seen, in the arrival's scan or among the returns that
+    # stopped earlier legs (marks), there is no way to the goal (and the robot retraces).
+    res = 0.1
+    occ = np.zeros((100, 100), dtype=bool)
+    occ[[0, -1], :] = occ[:, [0, -1]] = True
+    walled = occ.copy()
+    walled[:, 60:62] = True
+    walled[49:52, 60:62] = False  # y in [-0.1, 0.2)
+    lidar = Lidar(parse_config({}).sensor)
+    strategy = _OneScanMap(lidar.scan(World("open", occ, res, (-5.0, -5.0)), gtsam.Pose2(), None))
+    strategy.note_leg(0, np.array([[0.5, 0.05], [1.1, 0.05], [2.0, 0.05]]))
+    arrival = lidar.scan(World("wall", walled, res, (-5.0, -5.0)), gtsam.Pose2(), None)
+    here, goal = gtsam.Pose2(), (2.5, 0.0)
+    found = strategy.path_on_map(here, goal)
+    assert found is not None and found[1] == pytest.approx(2.5, abs=0.15)
+    if seen == "arrival scan":
+        assert strategy.path_on_map(here, goal, arrival) is None
+    else:
+        assert strategy.path_on_map(here, goal, marks=arrival.points()) is None
+    # A gap the disc fits through (0.6 m) is still planned through, on the trail or not.
+    walled[47:53, 60:62] = False
+    arrival = lidar.scan(World("door", walled, res, (-5.0, -5.0)), gtsam.Pose2(), None)
+    found = strategy.path_on_map(here, goal, arrival, arrival.points())
+    assert found is not None and found[1] == pytest.approx(2.5, abs=0.15)
