@@ -1227,8 +1227,9 @@ class LocalTreeStrategy(Strategy):
         scan: Scan | None = None,
     ) -> Decision:
         """Up to the parent: the shortest path in the window; after a leg from here that
-        stopped short, the shortest path on the whole map with the arrival ``scan`` over it
-        (:meth:`Strategy.path_on_map`); else the leg down retraced."""
+        stopped short, the shortest path on the whole map, with the arrival ``scan`` over it
+        and off the returns that stopped earlier legs (:meth:`Strategy.path_on_map`,
+        :meth:`stop_marks`); else the leg down retraced."""
         parent_local = grid_est.between(self.node_estimate(parent))
         path = self._plan(window, start, (parent_local.x(), parent_local.y()))
         if path is not None:
