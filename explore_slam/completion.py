@@ -52,12 +52,14 @@ from explore_slam.navigation import (
     goal_radii,
     hop_reach_cells,
     simplify,
+    tight_margin_m,
     traversable_mask,
 )
 
 __all__ = [
     "Completion",
     "FrontierGroup",
+    "cells_within",
     "check_completion",
     "frontier_mask",
     "known_space_mask",
@@ -172,17 +174,6 @@ def _nothing_within(marked: np.ndarray, radius_cells: float, dr: float, dc: floa
     return np.asarray(near == 0)
 
 
-def tight_margin_m(resolution: float) -> float:
-    """The least clearance margin a plan may keep, metres: half a cell diagonal.
-
-    A mask measures clearance from cell centres (to an occupied cell's centre, minus half a
-    cell), while the robot's centre on a straight segment between traversable cells strays
-    up to half a cell diagonal from the centres it crosses; this margin keeps its disc off
-    the occupied cells' squares all the same.
-    """
-    return resolution / math.sqrt(2.0)
-
-
 def known_space_mask(
     tristate: np.ndarray, traversable: np.ndarray, resolution: float, robot_radius_m: float
 ) -> np.ndarray:
@@ -278,7 +269,7 @@ def check_completion(
     }
     free = tri == FREE
     occupied = tri == OCCUPIED
-    blocked = _used(tri.shape, used_rc, rescan_radius_m / resolution)
+    blocked = cells_within(tri.shape, used_rc, rescan_radius_m / resolution)
     radii = goal_radii(navigation, resolution)
     snap = START_SNAP_M / resolution
     approach: dict[int, tuple[tuple[int, int], str, float]] = {}
@@ -375,12 +366,13 @@ def _within(mask: np.ndarray, radius_cells: float) -> np.ndarray:
     return np.asarray(d <= radius_cells + 1e-6)
 
 
-def _used(shape: tuple[int, int], used_rc: np.ndarray | None, radius_cells: float) -> np.ndarray:
-    """bool ``shape``: cells within ``radius_cells`` (between centres) of any of ``used_rc``."""
+def cells_within(shape: tuple[int, int], rc: np.ndarray | None, radius_cells: float) -> np.ndarray:
+    """bool ``shape``: cells within ``radius_cells`` (between centres) of any of the cells
+    ``rc`` ``(k, 2)`` (those outside ``shape`` are left out)."""
     out = np.zeros(shape, dtype=bool)
-    if used_rc is None or len(used_rc) == 0 or radius_cells <= 0:
+    if rc is None or len(rc) == 0 or radius_cells <= 0:
         return out
-    pts = np.asarray(used_rc, dtype=np.int64).reshape(-1, 2)
+    pts = np.asarray(rc, dtype=np.int64).reshape(-1, 2)
     seeds = np.ones(shape, dtype=np.uint8)
     inside = (pts[:, 0] >= 0) & (pts[:, 0] < shape[0]) & (pts[:, 1] >= 0) & (pts[:, 1] < shape[1])
     seeds[pts[inside, 0], pts[inside, 1]] = 0

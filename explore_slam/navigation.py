@@ -268,7 +268,7 @@ def _snap_start(
     """
     rows, cols = traversable.shape
     sr, sc = int(start[0]), int(start[1])
-    if 0 <= sr < rows and 0 <= sc < cols and traversable[sr, sc]:
+    if _passes(traversable, (sr, sc)):
         return (sr, sc), 0.0
     if radius_cells < 1.0:
         return None
@@ -325,11 +325,22 @@ def _hop_clear(occupied: np.ndarray, r0: int, c0: int, r1: int, c1: int, reach: 
     return True
 
 
+def tight_margin_m(resolution: float) -> float:
+    """The least clearance margin a plan may keep, metres: half a cell diagonal.
+
+    A mask measures clearance from cell centres (to an occupied cell's centre, minus half a
+    cell), while the robot's centre on a straight segment between traversable cells strays
+    up to half a cell diagonal from the centres it crosses; this margin keeps its disc off
+    the occupied cells' squares all the same.
+    """
+    return resolution / math.sqrt(2.0)
+
+
 def hop_reach_cells(robot_radius_m: float, resolution: float) -> float:
     """How far, in cells, the hop off a start the masks do not pass must keep the robot's
-    centre from the walls it comes nearer to (:func:`_snap_start`): its radius and half a
-    cell diagonal (the least margin a plan keeps, as ``completion.tight_margin_m``)."""
-    return robot_radius_m / resolution + 1.0 / math.sqrt(2.0)
+    centre from the walls it comes nearer to (:func:`_snap_start`): its radius and the least
+    margin a plan keeps (:func:`tight_margin_m`)."""
+    return (robot_radius_m + tight_margin_m(resolution)) / resolution
 
 
 def distance_field(

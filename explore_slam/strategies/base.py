@@ -15,7 +15,13 @@ import cv2
 import gtsam
 import numpy as np
 
-from explore_slam.completion import Completion, FrontierGroup, check_completion, path_on_safest
+from explore_slam.completion import (
+    Completion,
+    FrontierGroup,
+    cells_within,
+    check_completion,
+    path_on_safest,
+)
 from explore_slam.config import GridConfig, RunConfig
 from explore_slam.grid import GridFrame, OccupancyGrid, transform_xy
 from explore_slam.sim.lidar import Scan
@@ -118,22 +124,6 @@ def assemble(
     for key, pose in placed:
         integrate(grid, inv.compose(pose), scans[key], config)
     return grid
-
-
-def _within(frame: GridFrame, xy: np.ndarray, radius_cells: float) -> np.ndarray:
-    """Bool ``frame.shape``: the cells whose centres lie within ``radius_cells`` of a cell
-    holding one of the points ``xy`` ``(k, 2)`` (the frame's coordinates)."""
-    out = np.zeros(frame.shape, dtype=np.uint8)
-    rc = frame.xy_to_cell(xy)
-    rc = rc[frame.contains(rc)]
-    if len(rc) == 0:
-        return out.astype(bool)
-    out[rc[:, 0], rc[:, 1]] = 1
-    k = int(math.floor(radius_cells))
-    if k <= 0:
-        return out.astype(bool)
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
-    return np.asarray(cv2.dilate(out, disc), dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -374,16 +364,16 @@ class Strategy(ABC):
         frame, frame_pose = self.check_frame()
         grid = self.final_map(frame, frame_pose)
         inv = frame_pose.inverse()
-        seen = [np.zeros((0, 2))]
+        seen = [np.zeros((0, 2), dtype=np.int64)]
         if scan is not None:
             local = inv.compose(here)
             overlay(grid, local, scan, self.cfg.grid)
-            seen.append(transform_xy(local, scan.points()))
+            seen.append(frame.xy_to_cell(transform_xy(local, scan.points())))
         if marks is not None and len(marks):
             at = frame.xy_to_cell(transform_xy(inv, np.asarray(marks, dtype=float)))
-            at = at[frame.contains(at)]
-            grid.logodds[at[:, 0], at[:, 1]] = self.cfg.grid.l_max
-            seen.append(transform_xy(inv, np.asarray(marks, dtype=float)))
+            inside = at[frame.contains(at)]
+            grid.logodds[inside[:, 0], inside[:, 1]] = self.cfg.grid.l_max
+            seen.append(at)
         tri = grid.tristate()
         ends = np.array([[here.x(), here.y()], goal_xy], dtype=float)
         rc = frame.xy_to_cell(transform_xy(inv, ends))
@@ -392,7 +382,7 @@ class Strategy(ABC):
         driven = self._driven_mask(frame, inv, self.arrival_estimates())
         if driven is not None:
             radius_cells = self.cfg.motion.robot_radius_m / frame.resolution
-            driven &= ~_within(frame, np.vstack(seen), radius_cells)
+            driven &= ~cells_within(frame.shape, np.vstack(seen), radius_cells)
         found = path_on_safest(
             tri,
             frame.resolution,
