@@ -63,8 +63,10 @@ class Atlas:
         self._xy = np.zeros((0, 2))
         self._reach = np.zeros(0)
         self._grid_geometry: dict[int, tuple[float, ...]] = {}
-        """Per node: its grid pose (x, y, theta), cell size, origin (x, y) and shape (rows,
-        cols), as one row for :meth:`render`."""
+        """Per node: its grid pose (x, y, theta), cell size, origin (x, y) and the box of
+        its known cells (first row, first column, end row, end column), as one row for
+        :meth:`render`: a grid is warped only over that box, since its unknown cells (log-odds
+        0) add nothing to a merge. A grid is never changed once added."""
 
     # ------------------------------------------------------------- building
     def add_node(
@@ -94,9 +96,9 @@ class Atlas:
             gp.theta(),
             f.resolution,
             *f.origin,
-            f.shape[0],
-            f.shape[1],
+            *_known_box(grid.logodds),
         )
+        grid.logodds.flags.writeable = False  # its known box above stays true
         self.maps[map_id] = LocalMap(map_id, node_id, {node_id: gtsam.Pose2()})
         self.node_map[node_id] = map_id
         self.frame_pose[map_id] = estimate
@@ -276,7 +278,7 @@ class Atlas:
         k_to_pix[:, 1, 2] = -gy0 / gres - 0.5
         k_to_pix[:, 2, 2] = 1.0
         m = k_to_pix @ f_to_k @ dst_to_f
-        boxes = _footprints(m, grid[:, 6], grid[:, 7], *window.shape)
+        boxes = _footprints(m, grid[:, 6:10], *window.shape)
         moves = m[:, :2, :].copy()
         moves[:, :, 2] += m[:, :2, 0] * boxes[:, 0:1] + m[:, :2, 1] * boxes[:, 1:2]
         return moves, boxes
@@ -301,20 +303,20 @@ def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([x, y, a[:, 2] + b[:, 2]], axis=1)
 
 
-def _footprints(
-    m: np.ndarray, grid_rows: np.ndarray, grid_cols: np.ndarray, rows: int, cols: int
-) -> np.ndarray:
+def _footprints(m: np.ndarray, known: np.ndarray, rows: int, cols: int) -> np.ndarray:
     """int (n, 4) ``(c0, r0, c1, r1)``: the window's pixels (columns ``c0:c1``, rows
-    ``r0:r1``) that each grid (``grid_rows`` x ``grid_cols``) may cover, where ``m`` (n, 3, 3)
-    maps a window pixel to a grid pixel; the grid's outer cell edges mapped back, a pixel of
-    margin for rounding, clipped to the window ``rows`` x ``cols`` (empty when the grid lies
-    outside it)."""
+    ``r0:r1``) whose nearest grid pixel may lie in the grid's box of known cells, where ``m``
+    (n, 3, 3) maps a window pixel to a grid pixel and ``known`` (n, 4) holds each box's
+    first row, first column, end row and end column (:func:`_known_box`); the box's outer
+    cell edges mapped back, a pixel of margin for rounding, clipped to the window ``rows`` x
+    ``cols`` (empty when the box lies outside it, or is empty)."""
     a, b, c = m[:, 0, 0:1], m[:, 0, 1:2], m[:, 0, 2:3]
     d, e, f = m[:, 1, 0:1], m[:, 1, 1:2], m[:, 1, 2:3]
     det = a * e - b * d
-    # The four corners (u, v) of each grid: its outer cell edges, in its pixels.
-    u = np.stack([np.full_like(grid_cols, -0.5), grid_cols - 0.5], axis=1)[:, [0, 0, 1, 1]]
-    v = np.stack([np.full_like(grid_rows, -0.5), grid_rows - 0.5], axis=1)[:, [0, 1, 0, 1]]
+    # The four corners (u, v) of each box: its outer cell edges, in the grid's pixels.
+    r0, c0, r1, c1 = known.T
+    u = np.stack([c0 - 0.5, c1 - 0.5], axis=1)[:, [0, 0, 1, 1]]
+    v = np.stack([r0 - 0.5, r1 - 0.5], axis=1)[:, [0, 1, 0, 1]]
     xs = (e * (u - c) - b * (v - f)) / det
     ys = (a * (v - f) - d * (u - c)) / det
     out = np.empty((len(m), 4), dtype=np.int64)
@@ -322,4 +324,15 @@ def _footprints(
     out[:, 1] = np.maximum(np.floor(ys.min(axis=1)) - 1, 0)
     out[:, 2] = np.minimum(np.ceil(xs.max(axis=1)) + 2, cols)
     out[:, 3] = np.minimum(np.ceil(ys.max(axis=1)) + 2, rows)
+    out[r1 <= r0] = 0  # nothing known: nothing to add
     return out
+
+
+def _known_box(logodds: np.ndarray) -> tuple[int, int, int, int]:
+    """``(r0, c0, r1, c1)``: the smallest box ``logodds[r0:r1, c0:c1]`` holding every cell
+    with evidence (log-odds not 0); ``(0, 0, 0, 0)`` when there is none."""
+    rows = np.flatnonzero(logodds.any(axis=1))
+    if rows.size == 0:
+        return (0, 0, 0, 0)
+    cols = np.flatnonzero(logodds.any(axis=0))
+    return (int(rows[0]), int(cols[0]), int(rows[-1]) + 1, int(cols[-1]) + 1)

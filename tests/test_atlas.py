@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from explore_slam.atlas import Atlas
+from explore_slam.atlas import Atlas, _known_box
 from explore_slam.config import GridConfig
 from explore_slam.grid import FREE, OCCUPIED, GridFrame, OccupancyGrid
 
@@ -51,10 +51,13 @@ ORDER = [6, 1, 4, 2, 5, 3, 7]
 
 
 def build_atlas(world: dict[int, gtsam.Pose2]) -> Atlas:
-    """Maps m1 = {6, 1}, m2 = {4, 2}, m3 = {5, 3, 7} with member poses exact from ``world``."""
+    """Maps m1 = {6, 1}, m2 = {4, 2}, m3 = {5, 3, 7} with member poses exact from ``world``;
+    every grid distinct (one more cell of evidence, placed by the node)."""
     atlas = Atlas(CFG)
     for k in ORDER:
-        atlas.add_node(k, tiny_grid(), world[k])
+        grid = tiny_grid()
+        grid.logodds[k % 10, (3 * k) % 10] = 0.85
+        atlas.add_node(k, grid, world[k])
     for ref, members in SHARED.items():
         atlas.merge_loop(members, {k: world[ref].between(world[k]) for k in members[1:]})
     return atlas
@@ -178,8 +181,6 @@ def test_refresh_moves_poses_not_grids() -> None:
     world = {k: gtsam.Pose2(k, 0.5 * k, 0.1 * k) for k in range(1, 8)}
     atlas = build_atlas(world)
     atlas.merge_loop([1, 2], loop_relative(world, [1, 2]))
-    for k, g in atlas.grids.items():
-        g.logodds[k % 10, (3 * k) % 10] = 0.85  # make every grid distinct
     grids = dict(atlas.grids)
     arrays = {k: g.logodds for k, g in atlas.grids.items()}
     copies = {k: g.logodds.copy() for k, g in atlas.grids.items()}
@@ -413,7 +414,8 @@ def _render_whole_window(
 def test_render_resamples_each_grid_where_it_lands_as_over_the_whole_window(seed: int) -> None:
     # Each grid is resampled only over the window cells it covers: the same cells, bit for
     # bit, as resampling it over the whole window, for any poses, corrections and windows
-    # (grids partly or wholly outside the window included).
+    # (grids partly or wholly outside the window included). A grid's evidence lies in a box
+    # of random size and place, as a scan's does, or nowhere: only that box is resampled.
     rng = np.random.default_rng(seed)
     atlas = Atlas(CFG)
     placed = []
@@ -421,7 +423,9 @@ def test_render_resamples_each_grid_where_it_lands_as_over_the_whole_window(seed
         est = gtsam.Pose2(*rng.uniform(-6, 6, 2), rng.uniform(-math.pi, math.pi))
         half, res = rng.uniform(1.0, 4.0), float(rng.choice([0.05, 0.1]))
         grid = OccupancyGrid.empty(GridFrame.around((est.x(), est.y()), half, res), CFG)
-        grid.logodds[:] = rng.normal(0.0, 2.0, grid.shape).astype(np.float32)
+        (r0, r1), (c0, c1) = (np.sort(rng.integers(0, n + 1, 2)) for n in grid.shape)
+        box = rng.normal(0.0, 2.0, (r1 - r0, c1 - c0)).astype(np.float32)
+        grid.logodds[r0:r1, c0:c1] = box if rng.random() < 0.9 else 0.0
         atlas.add_node(k, grid, est, est.inverse())
         fix = gtsam.Pose2(*rng.normal(0.0, 0.05, 2), rng.normal(0.0, 0.02))
         placed.append((k, est.compose(fix) if k % 2 else est))
@@ -429,3 +433,25 @@ def test_render_resamples_each_grid_where_it_lands_as_over_the_whole_window(seed
     window = GridFrame.around(tuple(rng.uniform(-4, 4, 2)), rng.uniform(1.0, 10.0), 0.1)
     got = atlas.render(placed, frame_pose, window).logodds
     np.testing.assert_array_equal(got, _render_whole_window(atlas, placed, frame_pose, window))
+
+
+def test_a_grid_cannot_be_changed_once_added() -> None:
+    # The map DB keeps each node's grid as its scan made it (a render warps only the box of
+    # its known cells, found when it is added): a later write is refused, not lost.
+    atlas = Atlas(CFG)
+    grid = single_cell_grid()
+    atlas.add_node(1, grid, gtsam.Pose2())
+    with pytest.raises(ValueError):
+        grid.logodds[0, 0] = CFG.l_occ
+    assert atlas.grids[1].logodds[0, 0] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("cells", "box"),
+    [([], (0, 0, 0, 0)), ([(13, 5)], (13, 5, 14, 6)), ([(2, 9), (17, 3)], (2, 3, 18, 10))],
+)
+def test_known_box(cells: list[tuple[int, int]], box: tuple[int, int, int, int]) -> None:
+    vals = np.zeros(SINGLE_FRAME.shape, dtype=np.float32)
+    for rc in cells:
+        vals[rc] = CFG.l_free
+    assert _known_box(vals) == box
