@@ -14,9 +14,12 @@ from explore_slam.slam.pose_graph import (
     ISAM2_CONVERGED_STEP,
     ISAM2_MAX_EXTRA_UPDATES,
     ISAM2_RELINEARIZE_THRESHOLD,
+    MOVED_M,
+    MOVED_RAD,
     PoseGraph,
     _max_step,
     floor_covariance,
+    moved_rows,
     retract_rows,
 )
 
@@ -340,6 +343,7 @@ def test_retract_rows_is_gtsams_retraction() -> None:
         np.testing.assert_allclose(row[:2], [want.x(), want.y()], rtol=0.0, atol=1e-10)
         assert abs(math.remainder(row[2] - want.theta(), 2 * math.pi)) < 1e-12
         assert -math.pi <= row[2] <= math.pi
+    assert retract_rows(points[:0], steps[:0]).shape == (0, 3)
 
 
 def _drifting_graph_steps(
@@ -484,3 +488,36 @@ def test_a_chain_of_new_keys_or_a_loop_is_optimised_before_a_prediction() -> Non
     g.add_loop(0, 12, truth[0].between(truth[12]), None)
     g.between_covariance(12, 13)
     assert not g._dirty
+
+
+def test_moved_rows_known_answers() -> None:
+    """Past a millimetre in x or y, or a tenth of a milliradian in heading, wrapped: a turn
+    by a full circle and a hair is no turn, a full circle and more than the bound is one."""
+    placed = np.array([[1.0, 2.0, 3.0]] * 8)
+    est = placed.copy()
+    est[1, 0] += 2 * MOVED_M  # moved in x
+    est[2, 1] -= 2 * MOVED_M  # in y
+    est[3, 0] += 0.5 * MOVED_M  # not far enough
+    est[4, 2] += 2 * MOVED_RAD  # turned
+    est[5, 2] += 0.5 * MOVED_RAD  # not far enough
+    est[6, 2] -= 2 * math.pi - 0.5 * MOVED_RAD  # a full circle back, but a hair: no turn
+    est[7, 2] += 2 * math.pi + 2 * MOVED_RAD  # a full circle and a turn
+    assert moved_rows(est, placed).tolist() == [1, 2, 4, 7]
+    assert moved_rows(np.zeros((0, 3)), np.zeros((0, 3))).size == 0
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_moved_rows_is_the_wrapped_difference_past_the_bounds(seed: int) -> None:
+    # Invariant over random poses and corrections of every size, some a whole turn off.
+    rng = np.random.default_rng(seed)
+    n = 2000
+    placed = rng.uniform(-math.pi, math.pi, (n, 3))
+    scale = 10.0 ** rng.uniform(-6, -2, (n, 1))
+    est = placed + rng.normal(size=(n, 3)) * scale * (rng.random((n, 1)) < 0.7)
+    est[rng.random(n) < 0.2, 2] += 2 * math.pi * rng.choice([-1.0, 1.0])
+    d = est - placed
+    turn = np.abs(np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2])))
+    want = np.flatnonzero((np.abs(d[:, :2]).max(axis=1) > MOVED_M) | (turn > MOVED_RAD))
+    got = moved_rows(est, placed)
+    assert 0 < len(want) < n
+    np.testing.assert_array_equal(got, want)

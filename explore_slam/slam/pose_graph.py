@@ -25,9 +25,11 @@ convention; :meth:`covariance` returns the marginal of ``xi`` at a key.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import gtsam
+import numba
 import numpy as np
 
 from explore_slam.config import SlamConfig
@@ -69,9 +71,15 @@ def moved_rows(estimates: np.ndarray, placed: np.ndarray) -> np.ndarray:
     :meth:`PoseGraph.pose_array`) that differ from ``placed`` (the same shape: the poses maps
     were built or last moved at) by more than :data:`MOVED_M` in x or y or :data:`MOVED_RAD`
     in heading (wrapped)."""
-    d = np.asarray(estimates, dtype=float) - np.asarray(placed, dtype=float)
-    d[:, 2] = np.abs(np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2])))
-    return np.flatnonzero((np.abs(d[:, :2]).max(axis=1) > MOVED_M) | (d[:, 2] > MOVED_RAD))
+    d = np.abs(np.asarray(estimates, dtype=float) - np.asarray(placed, dtype=float))
+    moved = (d[:, 0] > MOVED_M) | (d[:, 1] > MOVED_M)
+    # A wrapped heading change is never larger than the plain one: only rows whose plain
+    # change passes the bound (a hair below it, for rounding) need the wrap worked out.
+    turned = np.flatnonzero(~moved & (d[:, 2] > MOVED_RAD * (1.0 - 1e-9)))
+    if turned.size:
+        dt = d[turned, 2]
+        moved[turned] = np.abs(np.arctan2(np.sin(dt), np.cos(dt))) > MOVED_RAD
+    return np.flatnonzero(moved)
 
 
 def floor_covariance(cov: np.ndarray | None, sigmas: np.ndarray) -> np.ndarray:
@@ -129,6 +137,11 @@ class PoseGraph:
         self._steps: np.ndarray | None = None
         """ISAM2's Gauss-Newton step of every key, rows as :attr:`_lin`'s, or None when an
         update has been made since it was read."""
+        self._est_rows = np.zeros((0, 3))
+        """The estimate of keys ``0 .. len - 1`` as of the last :meth:`pose_array`, and the
+        steps it was retracted by (:attr:`_est_steps`): a row is worked out again only where
+        its point or its step has changed since."""
+        self._est_steps = np.zeros((0, 3))
         self._new_factors = gtsam.NonlinearFactorGraph()  # since the last optimize()
         self._predicted: dict[int, tuple[int, gtsam.Pose2, np.ndarray]] = {}
         """Keys added since the last optimize() by odometry alone: ``j -> (i, measured,
@@ -343,14 +356,29 @@ class PoseGraph:
         With ISAM2 the estimate is not rebuilt as a whole (``gtsam.Values`` of every key)
         after each update: a key's estimate is its linearisation point moved by its
         Gauss-Newton step (``retract``), so the steps are read as one vector, the points are
-        kept and re-read only at the keys an update marked, and the retraction is done for
-        every row at once (:func:`retract_rows`). The same estimate to rounding, at a few
-        times less cost than the whole ``Values``.
+        kept and re-read only at the keys an update marked, and the retraction is done at
+        once for the rows whose point or step changed since the last call
+        (:func:`retract_rows`); an update changes the steps of the keys near its factors, so
+        the work of a call is an exact comparison of the steps beyond those. The same
+        estimate to rounding, at a few times less cost than the whole ``Values``.
         """
         if self._isam is None or not self._contiguous():
             arr = np.asarray(gtsam.utilities.extractPose2(self._current()), dtype=float)
             return arr.reshape(-1, 3)
-        est = retract_rows(self._lin_rows(), self._step_rows())
+        lin, relinearised = self._lin_rows()
+        steps = self._step_rows()
+        old, n = len(self._est_rows), len(lin)
+        if n > old:
+            self._est_rows = np.vstack([self._est_rows, np.zeros((n - old, 3))])
+            self._est_steps = np.vstack([self._est_steps, np.zeros((n - old, 3))])
+        redo = (steps != self._est_steps).any(axis=1)
+        redo[old:] = True
+        redo[relinearised] = True
+        rows = np.flatnonzero(redo)
+        if rows.size:
+            self._est_rows[rows] = retract_rows(lin[rows], steps[rows])
+            self._est_steps[rows] = steps[rows]
+        est = self._est_rows.copy()
         if self._new_values.size():  # added since the last optimize(): their first guesses
             extra = np.asarray(gtsam.utilities.extractPose2(self._new_values), dtype=float)
             est = np.vstack([est, extra.reshape(-1, 3)])
@@ -537,20 +565,22 @@ class PoseGraph:
             self._steps = np.asarray(vec, dtype=float).reshape(n, 3)
         return self._steps
 
-    def _lin_rows(self) -> np.ndarray:
+    def _lin_rows(self) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) ISAM2's linearisation point of keys ``0 .. n-1``, re-read at the keys the
-        updates since the last call marked (the only ones whose points can have moved)."""
+        updates since the last call marked (the only ones whose points can have moved), and
+        those keys (int array)."""
         assert self._isam is not None
         lin = self._isam.getLinearizationPoint()
         n = int(lin.size())
         old = len(self._lin)
         if n != old:
             self._lin = np.vstack([self._lin, np.zeros((n - old, 3))])
-        for k in self._marked:
+        marked = np.fromiter(self._marked, dtype=np.int64, count=len(self._marked))
+        for k in marked.tolist():
             p = lin.atPose2(k)
             self._lin[k] = (p.x(), p.y(), p.theta())
         self._marked.clear()
-        return self._lin
+        return self._lin, marked
 
     def _watched(self, keys: list[int]) -> list[gtsam.Pose2]:
         assert self._isam is not None
@@ -562,21 +592,26 @@ class PoseGraph:
         return self._marginals
 
 
+@numba.njit(cache=True, nogil=True)
 def retract_rows(points: np.ndarray, steps: np.ndarray) -> np.ndarray:
-    """``Pose2.retract`` row by row, vectorised: each pose of ``points`` (n, 3: x, y, theta)
-    moved by its tangent-space step of ``steps`` (n, 3: x, y in the pose's frame, then
-    heading), through ``Pose2.Expmap`` as GTSAM's retraction does."""
-    vx, vy, w = steps[:, 0], steps[:, 1], steps[:, 2]
-    small = np.abs(w) < 1e-10
-    sw, cw = np.sin(w), np.cos(w)
-    safe = np.where(small, 1.0, w)
-    ex = np.where(small, vx, (sw * vx - (1.0 - cw) * vy) / safe)
-    ey = np.where(small, vy, ((1.0 - cw) * vx + sw * vy) / safe)
-    c, s = np.cos(points[:, 2]), np.sin(points[:, 2])
+    """``Pose2.retract`` row by row: each pose of ``points`` (n, 3: x, y, theta) moved by its
+    tangent-space step of ``steps`` (n, 3: x, y in the pose's frame, then heading), through
+    ``Pose2.Expmap`` as GTSAM's retraction does. Compiled: a call costs its rows, not the
+    dozens of array operations a vectorised form needs, which dominate for the few rows an
+    update changes (:meth:`PoseGraph.pose_array`)."""
     out = np.empty_like(points)
-    out[:, 0] = points[:, 0] + c * ex - s * ey
-    out[:, 1] = points[:, 1] + s * ex + c * ey
-    out[:, 2] = np.arctan2(s * cw + c * sw, c * cw - s * sw)
+    for i in range(points.shape[0]):
+        vx, vy, w = steps[i, 0], steps[i, 1], steps[i, 2]
+        sw, cw = math.sin(w), math.cos(w)
+        if abs(w) < 1e-10:
+            ex, ey = vx, vy
+        else:
+            ex = (sw * vx - (1.0 - cw) * vy) / w
+            ey = ((1.0 - cw) * vx + sw * vy) / w
+        c, s = math.cos(points[i, 2]), math.sin(points[i, 2])
+        out[i, 0] = points[i, 0] + c * ex - s * ey
+        out[i, 1] = points[i, 1] + s * ex + c * ey
+        out[i, 2] = math.atan2(s * cw + c * sw, c * cw - s * sw)
     return out
 
 

@@ -180,7 +180,7 @@ class LocalTreeStrategy(Strategy):
         """The planning masks of the last window planned on (:meth:`_safe_masks`)."""
         # What the map DB holds for each node (estimate frame), to refresh only what moved.
         self._placed_nodes: list[int] = []
-        self._placed_keys: list[int] = []
+        self._placed_keys = np.zeros(0, dtype=np.int64)
         self._placed = np.zeros((0, 3))
         self._local_half = config.sensor.max_range_m + 2 * self.res
         self._step = 0
@@ -368,7 +368,7 @@ class LocalTreeStrategy(Strategy):
         self._scans[node] = scan
         map_id = self.atlas.add_node(node, grid, est, grid_pose)
         self._placed_nodes.append(node)
-        self._placed_keys.append(key)
+        self._placed_keys = np.append(self._placed_keys, key)
         self._placed = np.vstack([self._placed, [[est.x(), est.y(), est.theta()]]])
         self.tree.mark_visited(node, map_id)
         self.node_key[node] = key
@@ -902,7 +902,7 @@ class LocalTreeStrategy(Strategy):
         """
         if not self._placed_nodes:
             return
-        est = self.graph.pose_array()[np.asarray(self._placed_keys)]
+        est = self.graph.pose_array()[self._placed_keys]
         moved = moved_rows(est, self._placed)
         if moved.size == 0:
             return
