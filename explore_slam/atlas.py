@@ -56,17 +56,19 @@ class Atlas:
         self.version = 0
         """Counts the changes of what a render shows (a node added, maps merged, poses
         rewritten): two renders of the same maps and window at one version are equal."""
-        # Where every node is (estimate frame) and how far its grid reaches from it, as
-        # arrays, so finding the nodes near the robot costs no Python loop over the map.
-        self._ids: list[int] = []
+        # Where every node is (its estimate, x y theta) and how far its grid reaches from it,
+        # as arrays, so finding the nodes near the robot and placing their grids in a render
+        # cost no Python loop over the map. A row is rewritten whenever the node's map frame
+        # or its pose in the map changes (:meth:`_place`): it is :meth:`estimate`, exactly.
+        self._ids = np.zeros(0, dtype=np.int64)
         self._index: dict[int, int] = {}
-        self._xy = np.zeros((0, 2))
+        self._est = np.zeros((0, 3))
         self._reach = np.zeros(0)
-        self._grid_geometry: dict[int, tuple[float, ...]] = {}
-        """Per node: its grid pose (x, y, theta), cell size, origin (x, y) and the box of
-        its known cells (first row, first column, end row, end column), as one row for
-        :meth:`render`: a grid is warped only over that box, since its unknown cells (log-odds
-        0) add nothing to a merge. A grid is never changed once added."""
+        self._geometry = np.zeros((0, 10))
+        """Per node (rows as :attr:`_est`'s): its grid pose (x, y, theta), cell size, origin
+        (x, y) and the box of its known cells (first row, first column, end row, end column),
+        for :meth:`render`: a grid is warped only over that box, since its unknown cells
+        (log-odds 0) add nothing to a merge. A grid is never changed once added."""
 
     # ------------------------------------------------------------- building
     def add_node(
@@ -90,14 +92,8 @@ class Atlas:
         self.grids[node_id] = grid
         self.grid_poses[node_id] = grid_pose if grid_pose is not None else gtsam.Pose2()
         gp, f = self.grid_poses[node_id], grid.frame
-        self._grid_geometry[node_id] = (
-            gp.x(),
-            gp.y(),
-            gp.theta(),
-            f.resolution,
-            *f.origin,
-            *_known_box(grid.logodds),
-        )
+        geometry = (gp.x(), gp.y(), gp.theta(), f.resolution, *f.origin)
+        self._geometry = np.vstack([self._geometry, [*geometry, *_known_box(grid.logodds)]])
         grid.logodds.flags.writeable = False  # its known box above stays true
         self.maps[map_id] = LocalMap(map_id, node_id, {node_id: gtsam.Pose2()})
         self.node_map[node_id] = map_id
@@ -106,8 +102,9 @@ class Atlas:
         gp = self.grid_poses[node_id]
         corners = [gp.transformFrom(gtsam.Point2(x, y)) for x in (xmin, xmax) for y in (ymin, ymax)]
         self._index[node_id] = len(self._ids)
-        self._ids.append(node_id)
-        self._xy = np.vstack([self._xy, [[estimate.x(), estimate.y()]]])
+        self._ids = np.append(self._ids, node_id)
+        self._est = np.vstack([self._est, [[estimate.x(), estimate.y(), estimate.theta()]]])
+        self._place(node_id)
         self._reach = np.append(self._reach, max(float(np.hypot(*c)) for c in corners))
         return map_id
 
@@ -173,6 +170,7 @@ class Atlas:
                 for k, p in m.poses.items():
                     est = estimates.get(k)
                     m.poses[k] = ref_inv.compose(est if est is not None else old.compose(p))
+                ks = list(m.poses)  # every member's pose in the map was rewritten
             else:
                 ref_inv = self.frame_pose[mid].inverse()
                 for k in ks:
@@ -182,7 +180,7 @@ class Atlas:
 
     def _place(self, node_id: int) -> None:
         est = self.estimate(node_id)
-        self._xy[self._index[node_id]] = (est.x(), est.y())
+        self._est[self._index[node_id]] = (est.x(), est.y(), est.theta())
 
     # ------------------------------------------------------------ rendering
     def members_near(
@@ -192,20 +190,19 @@ class Atlas:
 
         Returns ``(node, pose of the node in the estimate frame)`` pairs, sorted by node id.
         """
+        return [(k, self.estimate(k)) for k in self._members_near(map_ids, center, radius_m)]
+
+    def _members_near(
+        self, map_ids: Iterable[int], center: gtsam.Pose2, radius_m: float
+    ) -> list[int]:
         wanted = set(map_ids)
-        return [
-            (k, self.estimate(k))
-            for k in self.nodes_near(center, radius_m)
-            if self.node_map[k] in wanted
-        ]
+        return [k for k in self.nodes_near(center, radius_m) if self.node_map[k] in wanted]
 
     def nodes_near(self, center: gtsam.Pose2, radius_m: float) -> list[int]:
         """Nodes (sorted) whose grids may reach within ``radius_m`` of ``center``'s position."""
-        if not self._ids:
-            return []
-        d = np.hypot(self._xy[:, 0] - center.x(), self._xy[:, 1] - center.y())
+        d = np.hypot(self._est[:, 0] - center.x(), self._est[:, 1] - center.y())
         idx = np.flatnonzero(d <= radius_m + self._reach)
-        return sorted(self._ids[i] for i in idx)
+        return [int(k) for k in np.sort(self._ids[idx])]
 
     def maps_near(self, center: gtsam.Pose2, radius_m: float) -> set[int]:
         """Maps with a member whose grid may reach within ``radius_m`` of ``center``."""
@@ -222,10 +219,18 @@ class Atlas:
         pixel's source pixel in each grid, and the window pixels each grid covers) are
         computed for all grids at once; only the resampling is done grid by grid.
         """
+        est = np.array([(p.x(), p.y(), p.theta()) for _, p in placed]).reshape(-1, 3)
+        return self._render([k for k, _ in placed], est, frame_pose, window)
+
+    def _render(
+        self, nodes: list[int], est: np.ndarray, frame_pose: gtsam.Pose2, window: GridFrame
+    ) -> OccupancyGrid:
+        """:meth:`render` of ``nodes`` at the estimates ``est`` (rows x, y, theta)."""
         acc = np.zeros(window.shape, dtype=np.float32)
-        if placed:
-            moves, boxes = self._placements(placed, frame_pose, window)
-            for (k, _), m, (c0, r0, c1, r1) in zip(placed, moves, boxes.tolist(), strict=True):
+        if nodes:
+            rows = [self._index[k] for k in nodes]
+            moves, boxes = _placements(est, self._geometry[rows], frame_pose, window)
+            for k, m, (c0, r0, c1, r1) in zip(nodes, moves, boxes.tolist(), strict=True):
                 if c0 >= c1 or r0 >= r1:
                     continue
                 warped = cv2.warpAffine(
@@ -243,46 +248,6 @@ class Atlas:
         np.clip(acc, self.config.l_min, self.config.l_max, out=acc)
         return OccupancyGrid(acc, window, self.config)
 
-    def _placements(
-        self, placed: list[tuple[int, gtsam.Pose2]], frame_pose: gtsam.Pose2, window: GridFrame
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """For each placed grid, the affine map (2, 3) from a pixel of its footprint in
-        ``window`` (offset to the footprint's corner) to its own pixel, and that footprint
-        ``(c0, r0, c1, r1)`` (int, :func:`_footprints`)."""
-        n = len(placed)
-        est = np.array([(p.x(), p.y(), p.theta()) for _, p in placed])
-        grid = np.array([self._grid_geometry[k] for k, _ in placed])
-        # The grid's frame in the window's frame: frame_pose^-1 * estimate * grid_pose.
-        f_inv = frame_pose.inverse()
-        t = _compose(_compose(np.array([[f_inv.x(), f_inv.y(), f_inv.theta()]]), est), grid[:, :3])
-        # Window pixel -> window frame (metres) -> grid frame -> grid pixel.
-        res = window.resolution
-        dst_to_f = np.array(
-            [
-                [res, 0.0, window.origin[0] + 0.5 * res],
-                [0.0, res, window.origin[1] + 0.5 * res],
-                [0.0, 0.0, 1.0],
-            ]
-        )
-        c, s = np.cos(t[:, 2]), np.sin(t[:, 2])
-        f_to_k = np.zeros((n, 3, 3))
-        f_to_k[:, 0, 0], f_to_k[:, 0, 1] = c, s
-        f_to_k[:, 1, 0], f_to_k[:, 1, 1] = -s, c
-        f_to_k[:, 0, 2] = -(c * t[:, 0] + s * t[:, 1])
-        f_to_k[:, 1, 2] = s * t[:, 0] - c * t[:, 1]
-        f_to_k[:, 2, 2] = 1.0
-        gres, gx0, gy0 = grid[:, 3], grid[:, 4], grid[:, 5]
-        k_to_pix = np.zeros((n, 3, 3))
-        k_to_pix[:, 0, 0] = k_to_pix[:, 1, 1] = 1.0 / gres
-        k_to_pix[:, 0, 2] = -gx0 / gres - 0.5
-        k_to_pix[:, 1, 2] = -gy0 / gres - 0.5
-        k_to_pix[:, 2, 2] = 1.0
-        m = k_to_pix @ f_to_k @ dst_to_f
-        boxes = _footprints(m, grid[:, 6:10], *window.shape)
-        moves = m[:, :2, :].copy()
-        moves[:, :, 2] += m[:, :2, 0] * boxes[:, 0:1] + m[:, :2, 1] * boxes[:, 1:2]
-        return moves, boxes
-
     def render_maps(
         self, map_ids: Iterable[int], frame_pose: gtsam.Pose2, window: GridFrame
     ) -> OccupancyGrid:
@@ -291,8 +256,49 @@ class Atlas:
         center_local = gtsam.Point2((xmin + xmax) / 2, (ymin + ymax) / 2)
         center = frame_pose.transformFrom(center_local)
         half_diag = math.hypot(xmax - xmin, ymax - ymin) / 2
-        placed = self.members_near(map_ids, gtsam.Pose2(center[0], center[1], 0.0), half_diag)
-        return self.render(placed, frame_pose, window)
+        nodes = self._members_near(map_ids, gtsam.Pose2(center[0], center[1], 0.0), half_diag)
+        est = self._est[[self._index[k] for k in nodes]]
+        return self._render(nodes, est, frame_pose, window)
+
+
+def _placements(
+    est: np.ndarray, geometry: np.ndarray, frame_pose: gtsam.Pose2, window: GridFrame
+) -> tuple[np.ndarray, np.ndarray]:
+    """For each grid placed at ``est`` (n, 3: its node's estimate, x y theta) with
+    ``geometry`` (n, 10, :attr:`Atlas._geometry`'s rows), the affine map (2, 3) from a pixel of
+    its footprint in ``window`` (offset to the footprint's corner) to its own pixel, and that
+    footprint ``(c0, r0, c1, r1)`` (int, :func:`_footprints`)."""
+    n = len(est)
+    # The grid's frame in the window's frame: frame_pose^-1 * estimate * grid_pose.
+    f_inv = frame_pose.inverse()
+    t = _compose(_compose(np.array([[f_inv.x(), f_inv.y(), f_inv.theta()]]), est), geometry[:, :3])
+    # Window pixel -> window frame (metres) -> grid frame -> grid pixel.
+    res = window.resolution
+    dst_to_f = np.array(
+        [
+            [res, 0.0, window.origin[0] + 0.5 * res],
+            [0.0, res, window.origin[1] + 0.5 * res],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    c, s = np.cos(t[:, 2]), np.sin(t[:, 2])
+    f_to_k = np.zeros((n, 3, 3))
+    f_to_k[:, 0, 0], f_to_k[:, 0, 1] = c, s
+    f_to_k[:, 1, 0], f_to_k[:, 1, 1] = -s, c
+    f_to_k[:, 0, 2] = -(c * t[:, 0] + s * t[:, 1])
+    f_to_k[:, 1, 2] = s * t[:, 0] - c * t[:, 1]
+    f_to_k[:, 2, 2] = 1.0
+    gres, gx0, gy0 = geometry[:, 3], geometry[:, 4], geometry[:, 5]
+    k_to_pix = np.zeros((n, 3, 3))
+    k_to_pix[:, 0, 0] = k_to_pix[:, 1, 1] = 1.0 / gres
+    k_to_pix[:, 0, 2] = -gx0 / gres - 0.5
+    k_to_pix[:, 1, 2] = -gy0 / gres - 0.5
+    k_to_pix[:, 2, 2] = 1.0
+    m = k_to_pix @ f_to_k @ dst_to_f
+    boxes = _footprints(m, geometry[:, 6:10], *window.shape)
+    moves = m[:, :2, :].copy()
+    moves[:, :, 2] += m[:, :2, 0] * boxes[:, 0:1] + m[:, :2, 1] * boxes[:, 1:2]
+    return moves, boxes
 
 
 def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:

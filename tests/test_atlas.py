@@ -331,15 +331,15 @@ def test_far_members_are_not_rendered(monkeypatch: pytest.MonkeyPatch) -> None:
     m1 = atlas.merge_loop([1, 2], {2: near[1].between(near[2])})
     window = GridFrame.around((0.0, 0.0), 2.0, 0.1)
     selected: list[list[int]] = []
-    render = atlas.render
+    render = atlas._render
 
     def spy(
-        placed: list[tuple[int, gtsam.Pose2]], frame_pose: gtsam.Pose2, win: GridFrame
+        nodes: list[int], est: np.ndarray, frame_pose: gtsam.Pose2, win: GridFrame
     ) -> OccupancyGrid:
-        selected.append([k for k, _ in placed])
-        return render(placed, frame_pose, win)
+        selected.append(list(nodes))
+        return render(nodes, est, frame_pose, win)
 
-    monkeypatch.setattr(atlas, "render", spy)
+    monkeypatch.setattr(atlas, "_render", spy)
     reference = atlas.render_maps([m1], gtsam.Pose2(), window)
     assert selected[-1] == [1, 2]
     # 200 far-away members join the same map: the window's member list does not change.
@@ -455,3 +455,43 @@ def test_known_box(cells: list[tuple[int, int]], box: tuple[int, int, int, int])
     for rc in cells:
         vals[rc] = CFG.l_free
     assert _known_box(vals) == box
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_kept_placements_are_the_estimates_through_merges_and_refreshes(seed: int) -> None:
+    # A render of maps places each grid from the atlas's kept rows; they must be each
+    # node's estimate exactly (as a render of the nodes at their estimates), whichever
+    # nodes a refresh moved, with or without their map's reference.
+    rng = np.random.default_rng(seed)
+    atlas = Atlas(CFG)
+    for k in range(1, 31):
+        shape = (int(rng.integers(8, 30)), int(rng.integers(8, 30)))
+        vals = rng.choice([0.0, CFG.l_free, CFG.l_occ], size=shape).astype(np.float32)
+        pose = gtsam.Pose2(*rng.uniform([-6, -6, -math.pi], [6, 6, math.pi]))
+        atlas.add_node(k, OccupancyGrid(vals, GridFrame(0.1, (-1.0, -1.0), shape), CFG), pose)
+    for _ in range(12):
+        if rng.random() < 0.4:
+            seq = [int(k) for k in rng.choice(np.arange(1, 31), 4, replace=False)]
+            atlas.merge_loop(
+                seq, {k: atlas.estimate(seq[0]).between(atlas.estimate(k)) for k in seq[1:]}
+            )
+        moved = rng.choice(np.arange(1, 31), int(rng.integers(1, 8)), replace=False)
+        atlas.refresh(
+            {
+                int(k): atlas.estimate(int(k)).compose(
+                    gtsam.Pose2(*rng.normal(0, [0.2, 0.2, 0.05]))
+                )
+                for k in moved
+            }
+        )
+        for k in atlas.grids:
+            e = atlas.estimate(k)
+            assert atlas._est[atlas._index[k]].tolist() == [e.x(), e.y(), e.theta()]
+        fp = gtsam.Pose2(*rng.uniform([-3, -3, -math.pi], [3, 3, math.pi]))
+        window = GridFrame(0.1, (-2.0, -2.0), (40, 50))
+        maps = list(atlas.maps)
+        everyone = [(k, atlas.estimate(k)) for k in sorted(atlas.grids)]
+        np.testing.assert_array_equal(
+            atlas.render_maps(maps, fp, window).logodds,
+            atlas.render(everyone, fp, window).logodds,
+        )
