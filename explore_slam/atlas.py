@@ -103,8 +103,8 @@ class Atlas:
         corners = [gp.transformFrom(gtsam.Point2(x, y)) for x in (xmin, xmax) for y in (ymin, ymax)]
         self._index[node_id] = len(self._ids)
         self._ids = np.append(self._ids, node_id)
-        self._est = np.vstack([self._est, [[estimate.x(), estimate.y(), estimate.theta()]]])
-        self._place(node_id)
+        self._est = np.vstack([self._est, np.zeros((1, 3))])
+        self._place(node_id)  # the row is estimate(), as every later rewrite makes it
         self._reach = np.append(self._reach, max(float(np.hypot(*c)) for c in corners))
         return map_id
 
@@ -223,12 +223,19 @@ class Atlas:
         return self._render([k for k, _ in placed], est, frame_pose, window)
 
     def _render(
-        self, nodes: list[int], est: np.ndarray, frame_pose: gtsam.Pose2, window: GridFrame
+        self,
+        nodes: list[int],
+        est: np.ndarray | None,
+        frame_pose: gtsam.Pose2,
+        window: GridFrame,
     ) -> OccupancyGrid:
-        """:meth:`render` of ``nodes`` at the estimates ``est`` (rows x, y, theta)."""
+        """:meth:`render` of ``nodes`` at the estimates ``est`` (rows x, y, theta), or at
+        their kept estimates (:attr:`_est`) when ``est`` is None."""
         acc = np.zeros(window.shape, dtype=np.float32)
         if nodes:
             rows = [self._index[k] for k in nodes]
+            if est is None:
+                est = self._est[rows]
             moves, boxes = _placements(est, self._geometry[rows], frame_pose, window)
             for k, m, (c0, r0, c1, r1) in zip(nodes, moves, boxes.tolist(), strict=True):
                 if c0 >= c1 or r0 >= r1:
@@ -257,8 +264,7 @@ class Atlas:
         center = frame_pose.transformFrom(center_local)
         half_diag = math.hypot(xmax - xmin, ymax - ymin) / 2
         nodes = self._members_near(map_ids, gtsam.Pose2(center[0], center[1], 0.0), half_diag)
-        est = self._est[[self._index[k] for k in nodes]]
-        return self._render(nodes, est, frame_pose, window)
+        return self._render(nodes, None, frame_pose, window)
 
 
 def _placements(

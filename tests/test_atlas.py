@@ -334,7 +334,7 @@ def test_far_members_are_not_rendered(monkeypatch: pytest.MonkeyPatch) -> None:
     render = atlas._render
 
     def spy(
-        nodes: list[int], est: np.ndarray, frame_pose: gtsam.Pose2, win: GridFrame
+        nodes: list[int], est: np.ndarray | None, frame_pose: gtsam.Pose2, win: GridFrame
     ) -> OccupancyGrid:
         selected.append(list(nodes))
         return render(nodes, est, frame_pose, win)

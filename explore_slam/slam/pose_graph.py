@@ -575,12 +575,12 @@ class PoseGraph:
         old = len(self._lin)
         if n != old:
             self._lin = np.vstack([self._lin, np.zeros((n - old, 3))])
-        marked = np.fromiter(self._marked, dtype=np.int64, count=len(self._marked))
-        for k in marked.tolist():
+        marked = list(self._marked)
+        for k in marked:
             p = lin.atPose2(k)
             self._lin[k] = (p.x(), p.y(), p.theta())
         self._marked.clear()
-        return self._lin, marked
+        return self._lin, np.array(marked, dtype=np.int64)
 
     def _watched(self, keys: list[int]) -> list[gtsam.Pose2]:
         assert self._isam is not None
