@@ -144,7 +144,7 @@ class OccupancyGrid:
         ranges: np.ndarray,
         hits: np.ndarray,
         hit_extension_m: float = 0.0,
-    ) -> None:
+    ) -> tuple[int, int, int, int]:
         """Integrate one scan taken at ``pose`` (the sensor's pose in this grid's frame).
 
         ``angles`` (n,) are beam angles in radians relative to the heading, ``ranges`` (n,)
@@ -157,15 +157,19 @@ class OccupancyGrid:
         measured range and marks occupied the cell ``hit_extension_m`` further along (at most
         0.49 of a cell): a return from a surface on a cell boundary then marks the obstacle
         cell behind the boundary, and no cell at or past the measured range is ever freed.
+
+        Returns the half-open cells ``(r0, r1, c0, c1)`` the scan may have touched
+        (:func:`scan_box`); no cell outside them changes.
         """
         c = self.config
+        ranges = np.ascontiguousarray(ranges, dtype=np.float64)
         _integrate(
             self.logodds,
             float(pose.x()),
             float(pose.y()),
             float(pose.theta()),
             np.ascontiguousarray(angles, dtype=np.float64),
-            np.ascontiguousarray(ranges, dtype=np.float64),
+            ranges,
             np.ascontiguousarray(hits, dtype=np.bool_),
             self.frame.origin[0],
             self.frame.origin[1],
@@ -176,6 +180,7 @@ class OccupancyGrid:
             c.l_max,
             float(hit_extension_m),
         )
+        return scan_box(self.frame, pose, ranges, hit_extension_m)
 
 
 def accumulate_scan(
@@ -219,7 +224,17 @@ def accumulate_scan(
         float(sign),
         False,
     )
-    # The kernel's own bounding box of the scan (``_integrate``).
+    return scan_box(frame, pose, ranges, hit_extension_m)
+
+
+def scan_box(
+    frame: GridFrame, pose: gtsam.Pose2, ranges: np.ndarray, hit_extension_m: float = 0.0
+) -> tuple[int, int, int, int]:
+    """The half-open cells ``(r0, r1, c0, c1)`` of ``frame`` that a scan from ``pose`` with
+    ``ranges`` may touch: the integration kernel's own bounding box (``_integrate``, the same
+    arithmetic), beyond which it writes nothing. Empty (``r0 == r1`` or ``c0 == c1``) when
+    the scan lies outside the frame."""
+    res = frame.resolution
     max_r = float(ranges.max()) if ranges.size else 0.0
     reach = (max_r + min(hit_extension_m, 0.49 * res)) / res + 2.0
     gx = (pose.x() - frame.origin[0]) / res

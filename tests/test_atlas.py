@@ -368,6 +368,26 @@ def test_members_near_counts_grid_reach() -> None:
     assert [k for k, _ in atlas.members_near([mids[0]], gtsam.Pose2(), 10.0)] == [1]
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_nodes_near_is_the_distance_rule(seed: int) -> None:
+    """nodes_near (a box first, then the distance) keeps exactly the nodes whose distance
+    to the centre is within the radius plus their grid's reach, also where it is equal."""
+    rng = np.random.default_rng(seed)
+    atlas = random_atlas(rng, 60, spread_m=10.0)
+    ids = np.array(sorted(atlas.grids))
+    xy = np.array([[atlas.estimate(k).x(), atlas.estimate(k).y()] for k in ids])
+    reach = np.array([atlas._reach[atlas._index[k]] for k in ids])
+    lo, hi = [-12.0, -12.0, -math.pi], [12.0, 12.0, math.pi]
+    centres = [gtsam.Pose2(*rng.uniform(lo, hi)) for _ in range(20)]
+    # On the boundary: a radius that puts a node exactly at radius + reach along one axis.
+    k = int(rng.integers(len(ids)))
+    centres.append(gtsam.Pose2(xy[k, 0] - reach[k] - 1.5, xy[k, 1], 0.0))
+    for c in centres:
+        for radius in (0.0, 1.5, 4.0):
+            d = np.hypot(xy[:, 0] - c.x(), xy[:, 1] - c.y())
+            assert atlas.nodes_near(c, radius) == ids[d <= radius + reach].tolist()
+
+
 def test_refresh_of_a_few_nodes_touches_only_those() -> None:
     """After a loop only the nodes the optimisation moved are passed: the others keep their
     poses in the estimate frame and in their maps."""

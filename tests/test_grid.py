@@ -543,6 +543,31 @@ def test_unclamped_sum_adds_and_takes_away_what_integrate_scan_adds(seed: int) -
     assert many.min() < CFG.l_min and many.max() > CFG.l_max
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_integrate_scan_changes_nothing_outside_the_box_it_returns(seed: int) -> None:
+    """The box integrate_scan returns (scan_box) holds every cell it changed, for scans from
+    inside the grid, from beyond its edge and from far away (an empty box)."""
+    rng = np.random.default_rng(seed)
+    frame = GridFrame(0.1, (-1.3, 0.7), (37, 45))
+    for centre in [(1.0, 2.5), (-2.5, 0.0), (40.0, -30.0)]:
+        grid = OccupancyGrid.empty(frame)
+        grid.logodds[:] = rng.choice([0.0, CFG.l_free, CFG.l_occ], size=frame.shape)
+        before = grid.logodds.copy()
+        pose = gtsam.Pose2(*(np.array(centre) + rng.uniform(-1, 1, 2)), rng.uniform(-3, 3))
+        n = 90
+        angles = np.sort(rng.uniform(-math.pi, math.pi, n))
+        ranges = rng.uniform(0.0, 3.0, n)
+        hits = rng.random(n) < 0.6
+        r0, r1, c0, c1 = grid.integrate_scan(pose, angles, ranges, hits, 0.05)
+        outside = np.ones(frame.shape, dtype=bool)
+        outside[r0:r1, c0:c1] = False
+        assert np.array_equal(grid.logodds[outside], before[outside])
+        if centre[0] > 30:
+            assert r0 == r1 or c0 == c1
+        else:
+            assert (grid.logodds != before).any()
+
+
 special_angles = st.sampled_from(
     [0.0, math.pi / 2, -math.pi / 2, math.pi, math.pi / 4, -3 * math.pi / 4]
 )

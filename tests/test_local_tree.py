@@ -21,14 +21,19 @@ import gtsam
 import numpy as np
 import pytest
 
-from explore_slam.config import parse_config
+from explore_slam.config import GridConfig, parse_config
 from explore_slam.experiment import RunResult, run
 from explore_slam.explorer import Explorer, Observer, Step
 from explore_slam.frontier import frontier_cells
 from explore_slam.grid import GridFrame, OccupancyGrid
 from explore_slam.sim.lidar import Lidar, Scan
-from explore_slam.strategies.base import DONE, DOWN, UP, VIA, Strategy, assemble
-from explore_slam.strategies.local_tree import LocalTreeStrategy, _rest_of, _visible_fraction
+from explore_slam.strategies.base import DONE, DOWN, UP, VIA, Strategy, assemble, overlay
+from explore_slam.strategies.local_tree import (
+    LocalTreeStrategy,
+    _grown,
+    _rest_of,
+    _visible_fraction,
+)
 from explore_slam.tree import NodeState
 from explore_slam.world import World
 
@@ -805,3 +810,48 @@ def test_a_trail_through_a_gap_the_robot_does_not_fit_is_not_planned_on(seen: st
     arrival = lidar.scan(World("door", walled, res, (-5.0, -5.0)), gtsam.Pose2(), None)
     found = strategy.path_on_map(here, goal, arrival, arrival.points())
     assert found is not None and found[1] == pytest.approx(2.5, abs=0.15)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_overlay_is_the_whole_window_rule(seed: int) -> None:
+    """overlay (worked out over the box the scan touches) equals its rule applied to the
+    whole window: occupied in the scan becomes certain, unknown cells take its evidence;
+    also for a scan from beyond the window's edge and one from far outside it."""
+    rng = np.random.default_rng(seed)
+    cfg = GridConfig()
+    frame = GridFrame(0.05, (-4.0, -3.0), (150, 170))
+    n = 360
+    for centre in [(0.0, 0.0), (-5.5, 1.0), (60.0, 0.0)]:
+        window = OccupancyGrid.empty(frame, cfg)
+        window.logodds[:] = rng.choice([0.0, 0.1, cfg.l_free, cfg.l_occ], size=frame.shape)
+        pose = gtsam.Pose2(*(np.array(centre) + rng.uniform(-1, 1, 2)), rng.uniform(-3, 3))
+        angles = np.linspace(-math.pi, math.pi, n, endpoint=False)
+        scan = Scan(angles, rng.uniform(0.2, 6.0, n), rng.random(n) < 0.7, 6.0)
+        now = OccupancyGrid.empty(frame, cfg)
+        now.integrate_scan(pose, scan.angles, scan.ranges, scan.hits, cfg.hit_extension_m)
+        expected = window.logodds.copy()
+        expected[now.occupied_mask()] = cfg.l_max
+        unknown = np.abs(expected) <= cfg.known_threshold
+        expected[unknown] += now.logodds[unknown]
+        overlay(window, pose, scan, cfg)
+        assert np.array_equal(window.logodds, expected)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_grown_marks_equal_a_dilation_of_the_whole_grid(seed: int) -> None:
+    """_grown (dilated over the box of its marks) equals cv2.dilate of the whole grid, for
+    marks in the middle, on the edges and corners, and none."""
+    rng = np.random.default_rng(seed)
+    shape = (int(rng.integers(20, 90)), int(rng.integers(20, 90)))
+    r = int(rng.integers(1, 8))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    corners = np.array([[0, 0], [shape[0] - 1, shape[1] - 1], [0, shape[1] - 1]])
+    for rc in [
+        np.zeros((0, 2), dtype=np.int64),
+        rng.integers(0, shape, size=(5, 2)),
+        corners[: int(rng.integers(1, 4))],
+        np.array([[shape[0] // 2, shape[1] // 2]]),
+    ]:
+        full = np.zeros(shape, dtype=np.uint8)
+        full[rc[:, 0], rc[:, 1]] = 1
+        assert np.array_equal(_grown(shape, rc, r), cv2.dilate(full, kernel).view(bool))

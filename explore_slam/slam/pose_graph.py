@@ -135,6 +135,7 @@ class PoseGraph:
         :attr:`_marked` collects until then (:meth:`pose_array`)."""
         self._marked: set[int] = set()
         self._steps: np.ndarray | None = None
+        self._key_list: list[int] = []
         """ISAM2's Gauss-Newton step of every key, rows as :attr:`_lin`'s, or None when an
         update has been made since it was read."""
         self._est_rows = np.zeros((0, 3))
@@ -561,7 +562,10 @@ class PoseGraph:
         assert self._isam is not None
         if self._steps is None:
             n = int(self._isam.getLinearizationPoint().size())
-            vec = self._isam.getDelta().vector(list(range(n)))
+            if len(self._key_list) < n:  # keys 0 .. n-1, kept: a list of them costs the graph
+                self._key_list.extend(range(len(self._key_list), n))
+            keys = self._key_list if len(self._key_list) == n else self._key_list[:n]
+            vec = self._isam.getDelta().vector(keys)
             self._steps = np.asarray(vec, dtype=float).reshape(n, 3)
         return self._steps
 

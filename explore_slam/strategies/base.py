@@ -90,21 +90,27 @@ def timed(
 DOWN, UP, VIA, GOAL, DONE = "down", "up", "via", "goal", "done"
 
 
-def integrate(grid: OccupancyGrid, pose: gtsam.Pose2, scan: Scan, config: GridConfig) -> None:
-    """Map one scan into ``grid`` at ``pose`` (hits marked ``hit_extension_m`` past the range)."""
-    grid.integrate_scan(pose, scan.angles, scan.ranges, scan.hits, config.hit_extension_m)
+def integrate(
+    grid: OccupancyGrid, pose: gtsam.Pose2, scan: Scan, config: GridConfig
+) -> tuple[int, int, int, int]:
+    """Map one scan into ``grid`` at ``pose`` (hits marked ``hit_extension_m`` past the range).
+    Returns the cells it may have touched (:meth:`OccupancyGrid.integrate_scan`)."""
+    return grid.integrate_scan(pose, scan.angles, scan.ranges, scan.hits, config.hit_extension_m)
 
 
 def overlay(grid: OccupancyGrid, pose: gtsam.Pose2, scan: Scan, config: GridConfig) -> None:
     """Lay the scan the robot has just taken at ``pose`` over a map of earlier ones: what it
     shows occupied becomes certain, and the cells the map does not know take its evidence.
     Obstacles right around the robot are then where its sensor sees them now, even where the
-    map's scans put them elsewhere or did not see them."""
+    map's scans put them elsewhere or did not see them. Only the box the scan may touch is
+    looked at (:func:`~explore_slam.grid.scan_box`): elsewhere the scan adds nothing."""
     now = OccupancyGrid.empty(grid.frame, config)
-    integrate(now, pose, scan, config)
-    grid.logodds[now.occupied_mask()] = config.l_max
-    unknown = ~grid.known_mask()
-    grid.logodds[unknown] += now.logodds[unknown]
+    r0, r1, c0, c1 = integrate(now, pose, scan, config)
+    seen = now.logodds[r0:r1, c0:c1]
+    part = grid.logodds[r0:r1, c0:c1]
+    part[seen > now.config.known_threshold] = config.l_max
+    unknown = np.abs(part) <= grid.config.known_threshold
+    part[unknown] += seen[unknown]
 
 
 def assemble(

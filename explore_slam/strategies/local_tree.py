@@ -475,7 +475,6 @@ class LocalTreeStrategy(Strategy):
         (and of those retired because their frontier became known), grown by
         ``_OVERLAP_M``. Local: only nearby maps are looked at.
         """
-        mask = np.zeros(frame.shape, dtype=np.uint8)
         to_grid = self._grid_frame(node).inverse()
         placed = []
         for k in self._nearby_members(node, maps):
@@ -489,13 +488,12 @@ class LocalTreeStrategy(Strategy):
             if fronts:  # one transform per member, for all its children's frontiers
                 t = to_grid.compose(self.node_estimate(k))
                 placed.append(transform_xy(t, np.concatenate(fronts)))
+        rc = np.zeros((0, 2), dtype=np.int64)
         if placed:
             rc = frame.xy_to_cell(np.concatenate(placed))
             rc = rc[frame.contains(rc)]
-            mask[rc[:, 0], rc[:, 1]] = 1
         r = max(1, math.ceil(_OVERLAP_M / frame.resolution - 1e-9))
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        return cv2.dilate(mask, kernel).view(bool)
+        return _grown(frame.shape, rc, r)
 
     def _untargeted(self, node: int, maps: set[int], segments: list[Segment]) -> list[Segment]:
         """The segments that are not the frontier of an unvisited child seen again.
@@ -1466,6 +1464,21 @@ def _rest_of(way: np.ndarray, xy: np.ndarray, near_m: float) -> tuple[np.ndarray
     if k == 0 and gap[0] <= near_m:
         return way[1:], float(gap[0])
     return np.vstack([foot[k], way[k + 1 :]]), float(gap[k])
+
+
+def _grown(shape: tuple[int, int], rc: np.ndarray, r: int) -> np.ndarray:
+    """bool ``shape``: the cells ``rc`` ((k, 2) rows and columns inside it) grown by an
+    elliptic kernel of radius ``r`` cells (``cv2.dilate``). Only the box of the cells and the
+    kernel's reach is worked on: no cell farther lies within reach of one."""
+    mask = np.zeros(shape, dtype=np.uint8)
+    if not len(rc):
+        return mask.view(bool)
+    mask[rc[:, 0], rc[:, 1]] = 1
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    r0, c0 = (int(v) for v in np.maximum(rc.min(axis=0) - r, 0))
+    r1, c1 = (int(v) for v in np.minimum(rc.max(axis=0) + r + 1, shape))
+    mask[r0:r1, c0:c1] = cv2.dilate(mask[r0:r1, c0:c1], kernel)
+    return mask.view(bool)
 
 
 def _by_edge_minus(child: Node) -> tuple[float, int]:
