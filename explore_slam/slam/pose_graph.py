@@ -329,12 +329,15 @@ class PoseGraph:
         if key not in self._keys:
             raise KeyError(f"unknown pose key {key}")
         if self._stale:
+            # A key read from ISAM2 is kept until the next optimize(); a key in ISAM2 is never
+            # one of the new values (those are keys added since), so the kept read comes first.
+            p = self._fresh.get(key)
+            if p is not None:
+                return p
             if self._new_values.exists(key):
                 return self._new_values.atPose2(key)
-            p = self._fresh.get(key)
-            if p is None:
-                assert self._isam is not None
-                p = self._fresh[key] = self._isam.calculateEstimatePose2(key)
+            assert self._isam is not None
+            p = self._fresh[key] = self._isam.calculateEstimatePose2(key)
             return p
         return self._estimate.atPose2(key)
 
