@@ -135,9 +135,11 @@ class PoseGraph:
         :attr:`_marked` collects until then (:meth:`pose_array`)."""
         self._marked: set[int] = set()
         self._steps: np.ndarray | None = None
-        self._key_list: list[int] = []
         """ISAM2's Gauss-Newton step of every key, rows as :attr:`_lin`'s, or None when an
         update has been made since it was read."""
+        self._key_list: list[int] = []
+        """The keys ``0 .. n-1`` the steps are read by, extended as keys are added (a list
+        made for each read would cost the size of the graph)."""
         self._est_rows = np.zeros((0, 3))
         """The estimate of keys ``0 .. len - 1`` as of the last :meth:`pose_array`, and the
         steps it was retracted by (:attr:`_est_steps`): a row is worked out again only where
@@ -565,10 +567,8 @@ class PoseGraph:
         assert self._isam is not None
         if self._steps is None:
             n = int(self._isam.getLinearizationPoint().size())
-            if len(self._key_list) < n:  # keys 0 .. n-1, kept: a list of them costs the graph
-                self._key_list.extend(range(len(self._key_list), n))
-            keys = self._key_list if len(self._key_list) == n else self._key_list[:n]
-            vec = self._isam.getDelta().vector(keys)
+            self._key_list.extend(range(len(self._key_list), n))  # keys are never removed
+            vec = self._isam.getDelta().vector(self._key_list)
             self._steps = np.asarray(vec, dtype=float).reshape(n, 3)
         return self._steps
 
