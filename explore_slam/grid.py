@@ -32,6 +32,17 @@ def transform_xy(pose: gtsam.Pose2, xy: np.ndarray) -> np.ndarray:
     return np.asarray(pts @ m[:2, :2].T + m[:2, 2]).reshape(-1, 2)
 
 
+def finite_points(xy: np.ndarray) -> np.ndarray:
+    """The rows of ``xy`` (any shape that holds ``(N, 2)`` points) with both coordinates
+    finite, as a C-contiguous float64 ``(M, 2)`` array (a view of ``xy`` when it is one
+    already and every point is finite): what the compiled kernels take."""
+    pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    fin = np.isfinite(pts)
+    if fin.all():
+        return np.ascontiguousarray(pts)
+    return np.ascontiguousarray(pts[fin[:, 0] & fin[:, 1]])
+
+
 @dataclass(frozen=True)
 class GridFrame:
     """Where a grid lies in its metric frame: cell size, lower-left corner and shape."""

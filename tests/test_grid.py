@@ -21,6 +21,7 @@ from explore_slam.grid import (
     OccupancyGrid,
     accumulate_scan,
     entropy_of_logodds,
+    finite_points,
 )
 
 CFG = GridConfig()
@@ -696,3 +697,18 @@ def test_grid_constructor_checks_shape_and_copies() -> None:
     c.logodds[0, 0] = 1.0
     assert g.logodds[0, 0] == 0.0 and c.frame == g.frame and c.config is g.config
     assert g.resolution == 1.0 and g.shape == (2, 3)
+
+
+def test_finite_points_keeps_the_finite_rows_in_order() -> None:
+    xy = np.array([[1.0, 2.0], [np.nan, 0.0], [3.0, np.inf], [4.0, 5.0], [-np.inf, np.nan]])
+    out = finite_points(xy)
+    assert out.dtype == np.float64 and out.flags.c_contiguous
+    assert np.array_equal(out, [[1.0, 2.0], [4.0, 5.0]])
+    clean = np.ascontiguousarray(xy[[0, 3]])
+    assert np.shares_memory(finite_points(clean), clean)  # nothing to drop: no copy
+    assert finite_points(np.zeros(0)).shape == (0, 2)
+    # A strided, integer or flat input comes back as contiguous float64 rows.
+    wide = np.arange(12, dtype=np.int64).reshape(2, 6)[:, ::3]
+    assert np.array_equal(finite_points(wide), [[0.0, 3.0], [6.0, 9.0]])
+    assert finite_points(wide).flags.c_contiguous
+    assert np.array_equal(finite_points([1, 2, 3, 4]), [[1.0, 2.0], [3.0, 4.0]])

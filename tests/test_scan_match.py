@@ -18,6 +18,7 @@ from explore_slam.slam.scan_match import (
     likelihood_field,
     match_scan,
     prepare_map,
+    squared_distances,
     window_from_covariance,
 )
 
@@ -230,6 +231,38 @@ def test_likelihood_field_is_one_on_walls_and_decays(room_map: OccupancyGrid) ->
     assert f[~occ].max() < 1.0
     empty = OccupancyGrid.empty(room_map.frame)
     assert not likelihood_field(empty).any()
+
+
+def test_squared_distances_are_the_exact_euclidean_transform() -> None:
+    """Bit for bit SciPy's exact transform (its square root), over seeded random masks of
+    every density and thin shapes; no True cell leaves infinity everywhere."""
+    from scipy.ndimage import distance_transform_edt
+
+    rng = np.random.default_rng(3)
+    shapes = [(1, 1), (1, 40), (40, 1), (2, 3), (57, 31), (130, 130)]
+    for trial in range(120):
+        shape = shapes[trial % len(shapes)]
+        mask = rng.random(shape) < [0.001, 0.02, 0.2, 0.7, 1.0][trial % 5]
+        if trial % 7 == 0:
+            mask[:] = False
+            mask[rng.integers(shape[0]), rng.integers(shape[1])] = True  # a single wall cell
+        d2 = squared_distances(mask)
+        if not mask.any():
+            assert np.isinf(d2).all()
+            continue
+        assert np.array_equal(np.sqrt(d2), distance_transform_edt(~mask))
+    assert np.isinf(squared_distances(np.zeros((4, 5), dtype=bool))).all()
+
+
+def test_prepared_fields_are_the_padded_fields(room_map: OccupancyGrid) -> None:
+    """The padded likelihood field and its log are, cell for cell and bit for bit, those of
+    the field padded with zeros (the pad's log is filled in, not computed per cell)."""
+    prepared = prepare_map(room_map, 1.0)
+    fpad = np.pad(likelihood_field(room_map), prepared.pad)
+    eps = scan_match.POINT_LIKELIHOOD_FLOOR
+    assert prepared.fpad.dtype == prepared.logf.dtype == np.float32
+    assert np.array_equal(prepared.fpad, fpad)
+    assert np.array_equal(prepared.logf, np.log(eps + (1.0 - eps) * fpad).astype(np.float32))
 
 
 @pytest.mark.parametrize("where", [offset(0.2, -0.1, 0.05), offset(-0.3, 0.3, -0.1)])

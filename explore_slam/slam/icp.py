@@ -36,6 +36,8 @@ import gtsam
 import numba
 import numpy as np
 
+from explore_slam.grid import finite_points
+
 #: Neighbours (including the point) whose principal axes give a reference point's normal.
 NORMAL_NEIGHBOURS = 6
 #: A reference point's neighbourhood is a line when its smaller principal spread is at most
@@ -141,8 +143,7 @@ class ReferenceScan:
 
 def prepare(reference: np.ndarray) -> ReferenceScan:
     """The :class:`ReferenceScan` of ``reference`` ((m, 2) endpoints in metres)."""
-    ref = np.asarray(reference, dtype=np.float64).reshape(-1, 2)
-    ref = np.ascontiguousarray(ref[np.all(np.isfinite(ref), axis=1)])
+    ref = finite_points(reference)
     index = PointIndex.build(ref)
     if len(ref) < 3:
         return ReferenceScan(ref, index, np.zeros_like(ref), np.zeros(len(ref), dtype=bool))
@@ -179,8 +180,7 @@ def register(
     distance. Returns None when either scan has too few points or too few pairs form
     (nothing to register).
     """
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    pts = np.ascontiguousarray(pts[np.all(np.isfinite(pts), axis=1)])
+    pts = finite_points(points)
     prepared = reference if isinstance(reference, ReferenceScan) else prepare(reference)
     ref = prepared.points
     if len(pts) < 10 or len(ref) < 10:
@@ -267,6 +267,18 @@ def _hash_points(
     return start, order
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _gap(q: float, lo: float, cell: float) -> float:
+    """Distance from ``q`` to the interval ``[lo, lo + cell]``, less a nanometre, never
+    negative: a lower bound of how far a point hashed into that cell lies (the hash's
+    division may round a point just across the cell's edge)."""
+    if q < lo:
+        return max(lo - q - 1e-9, 0.0)
+    if q > lo + cell:
+        return max(q - lo - cell - 1e-9, 0.0)
+    return 0.0
+
+
 @numba.njit(cache=True, nogil=True)
 def _nearest(
     qx: float,
@@ -309,9 +321,17 @@ def _nearest(
         for row in range(max(rq - ring, 0), min(rq + ring, rows - 1) + 1):
             edge = row == rq - ring or row == rq + ring
             step = 1 if edge else 2 * ring
+            gy = _gap(qy, y0 + row * cell, cell)
             col = cq - ring
             while col <= cq + ring:
                 if 0 <= col < cols:
+                    # A cell no nearer than the radius, or than the k-th point found, holds
+                    # no point that would be kept.
+                    gx = _gap(qx, x0 + col * cell, cell)
+                    g2 = gx * gx + gy * gy
+                    if g2 > r2 or (found == k and g2 >= best_d2[k - 1]):
+                        col += step
+                        continue
                     cell_k = row * cols + col
                     for j in range(start[cell_k], start[cell_k + 1]):
                         p = order[j]

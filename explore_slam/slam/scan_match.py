@@ -25,8 +25,9 @@ fast with Olson's multi-resolution branch and bound:
   from the best's) scoring at least ``match_ambiguity_ratio`` times the best; if one exists
   the match is ambiguous (a corridor, a repeated structure) and not ``ok``.
 
-The distance field is SciPy's, the coarse field OpenCV's; the rotations, the search, the
-covariance and the refinement are compiled (numba), scores summed in float64. A map matched
+The distance field (an exact separable transform), the rotations, the search, the covariance
+and the refinement are compiled (numba), the coarse field is OpenCV's; scores are summed in
+float64. A map matched
 against more than once is prepared once (:func:`prepare_map`: its fields, padded for the
 widest window, and its known cells), so a match then costs only the search.
 """
@@ -41,10 +42,9 @@ import cv2
 import gtsam
 import numba
 import numpy as np
-from scipy.ndimage import distance_transform_edt
 
 from explore_slam.config import SlamConfig
-from explore_slam.grid import OccupancyGrid
+from explore_slam.grid import OccupancyGrid, finite_points
 
 log = logging.getLogger(__name__)
 
@@ -157,8 +157,32 @@ def likelihood_field(grid: OccupancyGrid) -> np.ndarray:
     # The exact Euclidean distance, computed serially: OpenCV's precise distance transform
     # runs on several threads and its last bits may differ from one call to the next, which
     # a run that must repeat bit for bit cannot have.
-    d2 = distance_transform_edt(~occ, return_distances=True).astype(np.float32) ** 2
+    d2 = np.sqrt(squared_distances(occ)).astype(np.float32) ** 2
     return np.exp(-d2 / np.float32(2.0 * FIELD_SIGMA_CELLS**2)).astype(np.float32)
+
+
+def _log_likelihood(field: np.ndarray) -> np.ndarray:
+    """``log(eps + (1 - eps) F)`` (float32) of a likelihood field ``F``, ``eps`` the
+    :data:`POINT_LIKELIHOOD_FLOOR`: a point's log-likelihood in Olson's pose distribution."""
+    return np.log(POINT_LIKELIHOOD_FLOOR + (1.0 - POINT_LIKELIHOOD_FLOOR) * field).astype(
+        np.float32
+    )
+
+
+def squared_distances(mask: np.ndarray) -> np.ndarray:
+    """Squared Euclidean distance (float64, cells^2) from each cell of the bool (rows, cols)
+    ``mask`` to its nearest True cell (0 on one; ``inf`` everywhere when there is none).
+
+    Exact: the separable transform of Felzenszwalb & Huttenlocher ("Distance transforms of
+    sampled functions", 2012), a column pass then the lower envelope of parabolas along each
+    row, all in integers held exactly in float64. ``sqrt`` of it is, bit for bit,
+    ``scipy.ndimage.distance_transform_edt(~mask)``, in a tenth of the time on a node's map.
+    """
+    m = np.ascontiguousarray(mask, dtype=np.bool_)
+    out = np.empty(m.shape, dtype=np.float64)
+    if m.size:
+        _squared_distances(m, out)
+    return out
 
 
 class MatchMap:
@@ -177,10 +201,13 @@ class MatchMap:
         self.pad = int(pad)
         self.field = likelihood_field(grid)
         self.has_walls = bool(self.field.any())
-        self.fpad = np.pad(self.field, self.pad)
-        self.logf = np.log(
-            POINT_LIKELIHOOD_FLOOR + (1.0 - POINT_LIKELIHOOD_FLOOR) * self.fpad
-        ).astype(np.float32)
+        p, (h, w) = self.pad, self.field.shape
+        inner = (slice(p, p + h), slice(p, p + w))
+        self.fpad = np.zeros((h + 2 * p, w + 2 * p), dtype=np.float32)
+        self.fpad[inner] = self.field
+        # The pad is all zeros, so its log is one number; only the map's cells are taken.
+        self.logf = np.full(self.fpad.shape, _log_likelihood(np.zeros(1, np.float32))[0])
+        self.logf[inner] = _log_likelihood(self.field)
         self.known = cv2.dilate(grid.known_mask().astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         self._coarse: dict[int, np.ndarray] = {}
 
@@ -233,8 +260,7 @@ def match_scan(
     exact best of that lattice of poses, refined below the cell size. Median about 1 ms for
     360 points, +-0.5 m / +-10 degrees on a 130 x 130 map.
     """
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    pts = np.ascontiguousarray(pts[np.all(np.isfinite(pts), axis=1)])
+    pts = finite_points(points)
     n = int(pts.shape[0])
     res = grid.grid.resolution if isinstance(grid, MatchMap) else grid.resolution
     wc, blk, reach = _reach_cells(window_xy_m, res)
@@ -332,6 +358,65 @@ def _overlap(
 
 
 # ---------------------------------------------------------------- compiled kernels
+
+
+@numba.njit(cache=True, nogil=True)
+def _squared_distances(mask: np.ndarray, out: np.ndarray) -> None:
+    """Fills ``out`` with :func:`squared_distances` of ``mask`` (both (rows, cols))."""
+    rows, cols = mask.shape
+    inf = np.inf
+    # Columns: the squared distance to the nearest True cell of the same column, from the
+    # last one above (a row at a time, so memory is read in order) and then from below.
+    last = np.full(cols, -1, dtype=np.int64)
+    for r in range(rows):
+        for c in range(cols):
+            if mask[r, c]:
+                last[c] = r
+            out[r, c] = inf if last[c] < 0 else float((r - last[c]) * (r - last[c]))
+    last[:] = -1
+    for r in range(rows - 1, -1, -1):
+        for c in range(cols):
+            if mask[r, c]:
+                last[c] = r
+            if last[c] >= 0:
+                d = float((last[c] - r) * (last[c] - r))
+                if d < out[r, c]:
+                    out[r, c] = d
+    # Rows: the lower envelope of the parabolas (q - p)^2 + f(p) over the finite f(p).
+    f = np.empty(cols)
+    v = np.empty(cols, dtype=np.int64)
+    z = np.empty(cols + 1)
+    for r in range(rows):
+        k = -1
+        for q in range(cols):
+            f[q] = out[r, q]
+            if f[q] == inf:
+                continue
+            if k < 0:
+                k = 0
+                v[0] = q
+                z[0] = -inf
+                z[1] = inf
+                continue
+            while True:
+                p = v[k]
+                s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
+                if s <= z[k]:
+                    k -= 1
+                else:
+                    break
+            k += 1
+            v[k] = q
+            z[k] = s
+            z[k + 1] = inf
+        if k < 0:
+            continue  # no True cell in any column: the column pass left inf
+        j = 0
+        for q in range(cols):
+            while z[j + 1] < q:
+                j += 1
+            p = v[j]
+            out[r, q] = float((q - p) * (q - p)) + f[p]
 
 
 @numba.njit(cache=True, nogil=True)
