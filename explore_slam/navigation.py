@@ -23,6 +23,7 @@ Pipeline of :func:`plan`:
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -60,12 +61,16 @@ disc; beyond it one exact distance transform is cheaper (measured: at a 4-cell r
 dilation takes a tenth of the transform's time, at 14 cells as long)."""
 
 
+@functools.lru_cache(maxsize=64)
 def disc_offsets(k_min: int) -> np.ndarray:
     """uint8 ``(2r + 1, 2r + 1)`` kernel of the integer offsets ``(di, dj)`` with ``di^2 + dj^2
-    < k_min`` (centred): the cells nearer than ``sqrt(k_min)`` to the centre cell."""
+    < k_min`` (centred): the cells nearer than ``sqrt(k_min)`` to the centre cell. Made once
+    per ``k_min`` (a run asks for the same few every step) and read-only."""
     r = math.isqrt(max(k_min - 1, 0))
     ii, jj = np.mgrid[-r : r + 1, -r : r + 1]
-    return np.ascontiguousarray((ii * ii + jj * jj < k_min).astype(np.uint8))
+    disc = np.ascontiguousarray((ii * ii + jj * jj < k_min).astype(np.uint8))
+    disc.flags.writeable = False
+    return disc
 
 
 def clear_of(source_is_zero: np.ndarray, need_cells: float) -> np.ndarray:

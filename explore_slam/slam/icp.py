@@ -279,7 +279,7 @@ def _gap(q: float, lo: float, cell: float) -> float:
     return 0.0
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _nearest(
     qx: float,
     qy: float,
