@@ -564,7 +564,7 @@ def bench(
             help="Run each case again until its runs add up to this many seconds (at most "
             "9 runs; a step's time is its median over them); 0: once.",
         ),
-    ] = 20.0,
+    ] = 60.0,
     sets: SetOpt = None,
     rerun: Annotated[
         bool,

@@ -398,6 +398,15 @@ def test_a_short_case_runs_again_and_each_step_is_its_median(
         scaling_benchmark([1], ["sf"], min_case_s=-1.0)
 
 
+def test_bench_cli_default_case_time_is_the_benchmarks() -> None:
+    import inspect
+
+    from explore_slam import cli
+    from explore_slam.bench import MIN_CASE_S
+
+    assert inspect.signature(cli.bench).parameters["case_s"].default == MIN_CASE_S
+
+
 def test_bench_runs_a_short_case_on_both_sides_of_the_others(tmp_path: Path) -> None:
     # One at a time, every case has its first share of runs (at most half of them) before
     # any case has the rest, so a small case's runs lie on both sides of the others'; the
