@@ -132,7 +132,7 @@ TRAVEL_M_PER_SCALE = 5000.0
 _PROGRESS_EVERY = 5
 #: A case is run again until its runs add up to this many seconds (the default of
 #: ``bench --case-s``), so that a small world's median rests on more than one short run, and
-#: a x16 case (20 to 40 s a run) has two or three runs, on both sides of the x64 cases: one
+#: a x16 case (20 to 45 s a run) has two to four runs, on both sides of the x64 cases: one
 #: slow stretch of a shared machine then moves neither its medians nor a ratio between the
 #: planners at that size.
 MIN_CASE_S = 60.0
