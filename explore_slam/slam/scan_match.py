@@ -27,9 +27,9 @@ fast with Olson's multi-resolution branch and bound:
 
 The distance field (an exact separable transform), the rotations, the search, the covariance
 and the refinement are compiled (numba), the coarse field is OpenCV's; scores are summed in
-float64. A map matched
-against more than once is prepared once (:func:`prepare_map`: its fields, padded for the
-widest window, and its known cells), so a match then costs only the search.
+float64. A map matched against more than once is prepared once (:func:`prepare_map`: its
+fields, padded for the widest window, and its known cells), so a match then costs only the
+search.
 """
 
 from __future__ import annotations
@@ -176,7 +176,8 @@ def squared_distances(mask: np.ndarray) -> np.ndarray:
     Exact: the separable transform of Felzenszwalb & Huttenlocher ("Distance transforms of
     sampled functions", 2012), a column pass then the lower envelope of parabolas along each
     row, all in integers held exactly in float64. ``sqrt`` of it is, bit for bit,
-    ``scipy.ndimage.distance_transform_edt(~mask)``, in a tenth of the time on a node's map.
+    ``scipy.ndimage.distance_transform_edt(~mask)``, in about a third of its time on a node's
+    map (measured on 125 x 125 cells).
     """
     m = np.ascontiguousarray(mask, dtype=np.bool_)
     out = np.empty(m.shape, dtype=np.float64)
