@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -213,6 +213,15 @@ class Completion:
     """The frontier left in a map: every group, reachable or not."""
 
     groups: list[FrontierGroup]
+    fields: dict[str, tuple[np.ndarray, np.ndarray]] = field(
+        default_factory=dict, repr=False, compare=False
+    )
+    """The masks and distance fields from the robot the check made, by tier: ``(mask, field)``
+    (bool and float64, the map's shape). With them, :meth:`path_to` is the path
+    :func:`path_on_safest` would plan to an approach, without planning it again. Empty when
+    the check was asked not to keep them."""
+    robot_rc: tuple[int, int] = (0, 0)
+    """The robot's cell the fields start from."""
 
     @property
     def reachable(self) -> list[FrontierGroup]:
@@ -233,6 +242,20 @@ class Completion:
     def complete(self) -> bool:
         return not self.reachable
 
+    def path_to(self, group: FrontierGroup) -> tuple[np.ndarray, float] | None:
+        """:func:`path_on_safest` from the robot to ``group``'s approach on the checked map:
+        waypoint cells ``(m, 2)`` and the length in cells; None when the group has no
+        approach or the fields were not kept (:attr:`fields`).
+
+        The same path: the approach was found on the first mask on which any cell that
+        sees the group within the tolerance is reachable, so on no more cautious mask is the
+        approach itself reachable, and that is the first mask :func:`path_on_safest` takes.
+        """
+        if group.approach is None or group.tier not in self.fields:
+            return None
+        trav, dist = self.fields[group.tier]
+        return _path_along(trav, dist, self.robot_rc, group.approach)
+
 
 def check_completion(
     tristate: np.ndarray,
@@ -244,12 +267,15 @@ def check_completion(
     used_rc: np.ndarray | None = None,
     rescan_radius_m: float = 0.5,
     driven: np.ndarray | None = None,
+    keep_fields: bool = False,
 ) -> Completion:
     """The frontier groups of ``tristate`` (int8 ``(rows, cols)``), each with its approach.
 
     ``robot_rc`` is the robot's cell; ``used_rc`` ``(k, 2)`` are the cells of places already
     scanned from or set out for; approaches within ``rescan_radius_m`` of them are used up.
     ``driven``: cells the robot's centre has passed (:func:`safe_masks`' last tier).
+    ``keep_fields``: keep the masks and fields made (:attr:`Completion.fields`), for
+    :meth:`Completion.path_to`.
     """
     tri = np.asarray(tristate)
     mask = frontier_mask(tri, frontier)
@@ -275,11 +301,18 @@ def check_completion(
     approach: dict[int, tuple[tuple[int, int], str, float]] = {}
     dist = np.full(tri.shape, np.inf)
     hop = hop_reach_cells(robot_radius_m, resolution)
-    for tier, trav in safe_masks(tri, resolution, robot_radius_m, navigation, driven):
+    tiers = list(safe_masks(tri, resolution, robot_radius_m, navigation, driven))
+    fields: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for i, (tier, trav) in enumerate(tiers):
+        todo = [j for j in keep if j not in approach]
+        last = i == len(tiers) - 1
+        if not todo and not last:
+            continue  # every group has its approach; only the loosest mask's field is needed
         dist = distance_field(
             trav, robot_rc, snap_radius_cells=snap, occupied=occupied, hop_reach_cells=hop
         )
-        todo = [j for j in keep if j not in approach]
+        if keep_fields:
+            fields[tier] = (trav, dist)
         if not todo or not np.isfinite(dist).any():
             continue
         for j in todo:
@@ -305,7 +338,7 @@ def check_completion(
                 path_cells=math.inf if a is None else a[2],
             )
         )
-    return Completion(groups)
+    return Completion(groups, fields, (int(robot_rc[0]), int(robot_rc[1])))
 
 
 def _representative(cells: np.ndarray) -> tuple[int, int]:
@@ -402,10 +435,18 @@ def path_on_safest(
         dist = distance_field(
             trav, start_rc, snap_radius_cells=snap, occupied=occupied, hop_reach_cells=hop
         )
-        if not np.isfinite(dist[goal_rc]):
-            continue
-        cells = extract_path(dist, goal_rc)
-        if (int(cells[0, 0]), int(cells[0, 1])) != tuple(start_rc):
-            cells = np.vstack([np.asarray([start_rc], dtype=np.int64), cells])
-        return simplify(cells, trav), float(dist[goal_rc])
+        if np.isfinite(dist[goal_rc]):
+            return _path_along(trav, dist, start_rc, goal_rc)
     return None
+
+
+def _path_along(
+    trav: np.ndarray, dist: np.ndarray, start_rc: tuple[int, int], goal_rc: tuple[int, int]
+) -> tuple[np.ndarray, float]:
+    """The path down the field ``dist`` (from ``start_rc``) to ``goal_rc``, where it is
+    finite: waypoint cells ``(m, 2)``, string-pulled on ``trav`` (the first is the start
+    cell, a snapped start's hop included), and its length in cells."""
+    cells = extract_path(dist, goal_rc)
+    if (int(cells[0, 0]), int(cells[0, 1])) != tuple(start_rc):
+        cells = np.vstack([np.asarray([start_rc], dtype=np.int64), cells])
+    return simplify(cells, trav), float(dist[goal_rc])

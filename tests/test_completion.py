@@ -251,3 +251,80 @@ def test_between_centres_brute_force(seed: int) -> None:
         mids += [(r + s / 2, c) for s in (-1, 1) if 0 <= r + s < rows]
         expect[r, c] = clear((r, c), radius) and any(clear(m, radius + margin) for m in mids)
     np.testing.assert_array_equal(_between_centres(tri, res, radius, margin), expect)
+
+
+def _cluttered(seed: int) -> tuple[np.ndarray, tuple[int, int], np.ndarray]:
+    """A seeded room of walls with gaps, posts and unknown patches; a free robot cell; and
+    a driven line from the robot across the room."""
+    rng = np.random.default_rng(4200 + seed)
+    rows, cols = int(rng.integers(30, 60)), int(rng.integers(40, 90))
+    tri = _room(rows, cols)
+    for _ in range(int(rng.integers(1, 4))):  # walls across the room, each with a gap
+        c = int(rng.integers(8, cols - 8))
+        tri[:, c] = OCCUPIED
+        g = int(rng.integers(2, rows - 8))
+        tri[g : g + int(rng.integers(4, 8)), c] = FREE
+    tri[rng.random((rows, cols)) < 0.01] = OCCUPIED
+    for _ in range(int(rng.integers(1, 4))):
+        r, c = int(rng.integers(1, rows - 6)), int(rng.integers(1, cols - 6))
+        tri[r : r + int(rng.integers(3, 12)), c : c + int(rng.integers(3, 12))] = UNKNOWN
+    free = np.argwhere(tri[3:-3, 3:6] == FREE) + np.array([3, 3])
+    robot = (int(free[0, 0]), int(free[0, 1])) if len(free) else (rows // 2, 4)
+    tri[robot] = FREE
+    driven = _driven(tri.shape, [robot, (int(rng.integers(1, rows - 1)), cols - 3)])
+    return tri, robot, driven
+
+
+def test_the_path_to_an_approach_is_the_one_planned_afresh() -> None:
+    # Completion.path_to walks down the field the check made; path_on_safest plans on the
+    # masks again from the most cautious. Over seeded rooms (and with a driven tier) the
+    # two give the same waypoints and length, on every tier an approach was found on.
+    tiers = set()
+    for seed in range(40):
+        tri, robot, driven = _cluttered(seed)
+        for d in (None, driven):
+            comp = check_completion(tri, RES, robot, RADIUS, NAV, FRONT, driven=d, keep_fields=True)
+            for g in comp.open:
+                assert g.approach is not None
+                tiers.add(g.tier)
+                got = comp.path_to(g)
+                want = path_on_safest(tri, RES, robot, g.approach, RADIUS, NAV, d)
+                assert got is not None and want is not None
+                assert np.array_equal(got[0], want[0]) and got[1] == want[1] == g.path_cells
+            # Without its fields a check gives no path (the caller plans one).
+            plain = check_completion(tri, RES, robot, RADIUS, NAV, FRONT, driven=d)
+            assert [(g.approach, g.tier, g.path_cells, g.reachable) for g in plain.groups] == [
+                (g.approach, g.tier, g.path_cells, g.reachable) for g in comp.groups
+            ]
+            assert all(plain.path_to(g) is None for g in plain.open)
+    assert {"known space", "fits"} <= tiers  # more than the most cautious mask was needed
+
+
+def test_a_strategys_driven_cells_are_each_leg_drawn_on_its_own() -> None:
+    # The legs are drawn in one call: the cells are those of drawing each leg alone, from
+    # its departure's estimate through its positions to the next arrival's (the last leg,
+    # whose arrival is not known yet, ends at its last position).
+    import cv2
+
+    rng = np.random.default_rng(77)
+    cfg = parse_config({"world": "tiny", "planner": "sf"}).effective()
+    cfg.grid.resolution_m = RES
+    s = ShortestFrontierStrategy(cfg)
+    frame = GridFrame(RES, (-6.0, -5.0), (110, 130))
+    inv = gtsam.Pose2(0.4, -0.3, 0.2)
+    estimates = [gtsam.Pose2(*rng.uniform(-4, 4, 2), rng.uniform(-3, 3)) for _ in range(12)]
+    s.driven = [(k, rng.uniform(-3, 3, (int(rng.integers(1, 6)), 2))) for k in range(12)]
+    s.driven.append((20, np.zeros((1, 2))))  # an arrival not in the estimates: left out
+    want = np.zeros(frame.shape, dtype=np.uint8)
+    for k, xy in s.driven[:-1]:
+        start = inv.compose(estimates[k])
+        line = [[start.x(), start.y()], *(start.transformFrom(gtsam.Point2(*p)) for p in xy)]
+        if k + 1 < len(estimates):
+            end = inv.compose(estimates[k + 1])
+            line.append([end.x(), end.y()])
+        rc = frame.xy_to_cell(np.array(line, dtype=float))[:, ::-1].astype(np.int32)
+        cv2.polylines(want, [rc.reshape(-1, 1, 2)], False, 1, lineType=cv2.LINE_4)
+    got = s._driven_mask(frame, inv, estimates)
+    assert got is not None and np.array_equal(got, want.astype(bool)) and got.sum() > 100
+    s.driven = []
+    assert s._driven_mask(frame, inv, estimates) is None

@@ -258,23 +258,29 @@ class Strategy(ABC):
         """The cells of ``frame`` on the legs driven (:attr:`driven`), each from its
         departure's estimate through the positions passed to the next arrival's estimate;
         ``inv`` maps the estimate frame to the frame's pose. None when no leg is known."""
-        mask = np.zeros(frame.shape, dtype=np.uint8)
-        drawn = False
+        parts: list[np.ndarray] = []
+        lengths: list[int] = []
         for k, xy in self.driven:
             if k >= len(estimates):
                 continue
             start = inv.compose(estimates[k])
-            line = [np.array([[start.x(), start.y()]]), transform_xy(start, xy)]
+            parts += [np.array([[start.x(), start.y()]]), transform_xy(start, xy)]
+            n = 1 + len(xy)
             if k + 1 < len(estimates):
                 end = inv.compose(estimates[k + 1])
-                line.append(np.array([[end.x(), end.y()]]))
-            rc = frame.xy_to_cell(np.vstack(line))
-            # 4-connected: a path may not cut a corner (:func:`navigation.distance_field`),
-            # so an 8-connected line would break at each diagonal step in a narrow door.
-            pts = [rc[:, ::-1].astype(np.int32).reshape(-1, 1, 2)]
-            cv2.polylines(mask, pts, False, 1, lineType=cv2.LINE_4)
-            drawn = True
-        return mask.astype(bool) if drawn else None
+                parts.append(np.array([[end.x(), end.y()]]))
+                n += 1
+            lengths.append(n)
+        if not lengths:
+            return None
+        # Every leg's cells at once, then drawn leg by leg in one call (each its own line).
+        rc = np.ascontiguousarray(frame.xy_to_cell(np.vstack(parts))[:, ::-1], dtype=np.int32)
+        lines = np.split(rc.reshape(-1, 1, 2), np.cumsum(lengths)[:-1])
+        mask = np.zeros(frame.shape, dtype=np.uint8)
+        # 4-connected: a path may not cut a corner (:func:`navigation.distance_field`), so an
+        # 8-connected line would break at each diagonal step in a narrow door.
+        cv2.polylines(mask, lines, False, 1, lineType=cv2.LINE_4)
+        return mask.astype(bool)
 
     def count_drop(self, reason: str, n: int = 1) -> None:
         """Count ``n`` frontier segments dropped for ``reason`` (result.json, Rerun events)."""
@@ -312,9 +318,11 @@ class Strategy(ABC):
         frame = GridFrame.around((float(lo[0] + hi[0]) / 2, float(lo[1] + hi[1]) / 2), half, res)
         return frame, gtsam.Pose2()
 
-    def remaining_frontier(self) -> FrontierCheck:
+    def remaining_frontier(self, keep_fields: bool = False) -> FrontierCheck:
         """The completion check (:mod:`explore_slam.completion`) on the whole estimated map,
         from the robot's estimate; places scanned from and :attr:`tried_xy` are used up.
+        ``keep_fields``: keep its distance fields, for the path to an approach
+        (:meth:`~explore_slam.completion.Completion.path_to`).
 
         The map and the estimates change only at an arrival, so a check asked for again with
         no arrival and no place tried since (the explorer's, after the strategy's own that
@@ -341,6 +349,7 @@ class Strategy(ABC):
             used_rc=frame.xy_to_cell(used_xy),
             rescan_radius_m=self.cfg.explorer.rescan_radius_m,
             driven=driven,
+            keep_fields=keep_fields,
         )
         robot = (int(robot_rc[0]), int(robot_rc[1]))
         check = FrontierCheck(comp, frame, frame_pose, tri, robot, driven)
@@ -411,20 +420,29 @@ class Strategy(ABC):
         check's map (most cautious mask first). Each approach offered is used up at once, so
         the same place is never set out for twice and a run ends after finitely many of
         these. None when nothing is left to go to."""
-        check = self.remaining_frontier()
+        check = self.remaining_frontier(keep_fields=True)
+        try:
+            return self._onward_from(check, here)
+        finally:
+            check.completion.fields.clear()  # the fields are the size of the map: not kept
+
+    def _onward_from(self, check: FrontierCheck, here: gtsam.Pose2) -> Onward | None:
+        """:meth:`onward` on the check made."""
         for g in check.completion.open:
             assert g.approach is not None
             gx, gy = map(float, check.to_estimate(np.array([g.approach]))[0])
             self.tried_xy.append((gx, gy))
-            found = path_on_safest(
-                check.tristate,
-                check.frame.resolution,
-                check.robot_rc,
-                g.approach,
-                self.cfg.motion.robot_radius_m,
-                self.cfg.navigation,
-                check.driven,
-            )
+            found = check.completion.path_to(g)
+            if found is None:  # a check made without its fields
+                found = path_on_safest(
+                    check.tristate,
+                    check.frame.resolution,
+                    check.robot_rc,
+                    g.approach,
+                    self.cfg.motion.robot_radius_m,
+                    self.cfg.navigation,
+                    check.driven,
+                )
             if found is None:
                 self.count_drop("completion check: no path to its approach")
                 continue
