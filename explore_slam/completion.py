@@ -317,9 +317,18 @@ def check_completion(
             continue
         for j in todo:
             eye = _representative(cells[j])
-            near = free_distance(free, cells[j], max_cost_cells=max(radii))
+            # A free path no longer than the widest tolerance stays this near its group (a
+            # step moves one row or column at most), so the group's free distance and its
+            # candidates are those of a window around it: the work follows the group, not
+            # the size of the map.
+            r0, r1, c0, c1 = _around(cells[j], math.ceil(max(radii)) + 1, tri.shape)
+            win = (slice(r0, r1), slice(c0, c1))
+            near = free_distance(free[win], cells[j] - (r0, c0), max_cost_cells=max(radii))
+            sub_blocked = blocked[win] if blocked is not None else None
             for radius in radii:
-                goal = _sighted(dist, near, radius, occupied, eye, blocked)
+                goal = _sighted(
+                    dist[win], near, radius, occupied, eye, sub_blocked, offset=(r0, c0)
+                )
                 if goal is not None:
                     approach[j] = (goal, tier, float(dist[goal]))
                     break
@@ -341,6 +350,14 @@ def check_completion(
     return Completion(groups, fields, (int(robot_rc[0]), int(robot_rc[1])))
 
 
+def _around(cells: np.ndarray, margin: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """Half-open ``(r0, r1, c0, c1)``: the bounding box of ``cells`` ``(k, 2)`` grown by
+    ``margin`` cells, clipped to ``shape``."""
+    lo = np.maximum(cells.min(axis=0) - margin, 0)
+    hi = np.minimum(cells.max(axis=0) + margin + 1, shape)
+    return int(lo[0]), int(hi[0]), int(lo[1]), int(hi[1])
+
+
 def _representative(cells: np.ndarray) -> tuple[int, int]:
     """The group's cell nearest to its mean cell (as Eq. 3)."""
     mean = cells.mean(axis=0)
@@ -355,12 +372,17 @@ def _sighted(
     occupied: np.ndarray,
     target: tuple[int, int],
     blocked: np.ndarray | None,
+    offset: tuple[int, int] = (0, 0),
 ) -> tuple[int, int] | None:
     """The reachable cell (finite ``dist``, not ``blocked``) within ``radius_cells`` of a group
     through free cells (``near``, its free distance) that sees ``target`` (no occupied cell on
-    the straight line between the two centres), nearest to the group first, then by ``dist``;
-    None if there is none. A place behind a wall's end is near the group through free cells
-    but shows nothing of it."""
+    the straight line between the two centres), nearest to the group first, then by ``dist``
+    (then in row-major order); None if there is none. A place behind a wall's end is near the
+    group through free cells but shows nothing of it.
+
+    ``dist``, ``near`` and ``blocked`` may be a window of the map whose first cell is the
+    map's ``offset`` (row, col); ``occupied``, ``target`` and the cell returned are the whole
+    map's, so the lines of sight are sampled as on the whole map."""
     cand = (near <= radius_cells + 1e-9) & np.isfinite(dist)
     if blocked is not None:
         cand &= ~blocked
@@ -369,7 +391,7 @@ def _sighted(
         return None
     cols = dist.shape[1]
     order = idx[np.lexsort((dist.ravel()[idx], near.ravel()[idx]))]
-    rc = np.stack([order // cols, order % cols], axis=1)
+    rc = np.stack([order // cols + offset[0], order % cols + offset[1]], axis=1)
     for lo in range(0, len(rc), 256):
         batch = rc[lo : lo + 256]
         seen = _clear_lines(occupied, batch, target)

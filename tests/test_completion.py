@@ -328,3 +328,47 @@ def test_a_strategys_driven_cells_are_each_leg_drawn_on_its_own() -> None:
     assert got is not None and np.array_equal(got, want.astype(bool)) and got.sum() > 100
     s.driven = []
     assert s._driven_mask(frame, inv, estimates) is None
+
+
+def test_an_approach_found_in_a_window_around_its_group_is_the_whole_maps() -> None:
+    # The free distance from a group is bounded by the widest goal tolerance, so a window
+    # that much larger than the group holds every candidate: the approach _sighted finds
+    # there is the one it finds on the whole map, ties and lines of sight included.
+    from explore_slam.completion import _around, _sighted
+    from explore_slam.navigation import distance_field, free_distance, goal_radii
+
+    radii = goal_radii(NAV, RES)
+    margin = int(np.ceil(max(radii))) + 1
+    found = 0
+    for seed in range(30):
+        tri, robot, _ = _cluttered(seed)
+        free, occupied = tri == FREE, tri == OCCUPIED
+        rng = np.random.default_rng(seed)
+        blocked = rng.random(tri.shape) < 0.05
+        dist = distance_field(free, robot)
+        comp = check_completion(tri, RES, robot, RADIUS, NAV, FRONT)
+        for g in comp.groups:
+            eye = (int(g.cells[len(g.cells) // 2, 0]), int(g.cells[len(g.cells) // 2, 1]))
+            whole = free_distance(free, g.cells, max_cost_cells=max(radii))
+            r0, r1, c0, c1 = _around(g.cells, margin, tri.shape)
+            win = (slice(r0, r1), slice(c0, c1))
+            part = free_distance(free[win], g.cells - (r0, c0), max_cost_cells=max(radii))
+            assert np.array_equal(part, whole[win])
+            outside = whole.copy()
+            outside[win] = np.inf
+            assert np.isinf(outside).all()  # nothing labelled beyond the window
+            for radius in radii:
+                for b in (None, blocked):
+                    want = _sighted(dist, whole, radius, occupied, eye, b)
+                    got = _sighted(
+                        dist[win],
+                        part,
+                        radius,
+                        occupied,
+                        eye,
+                        None if b is None else b[win],
+                        offset=(r0, c0),
+                    )
+                    assert got == want
+                    found += want is not None
+    assert found > 50
