@@ -324,10 +324,9 @@ def check_completion(
             r0, r1, c0, c1 = _around(cells[j], math.ceil(max(radii)) + 1, tri.shape)
             win = (slice(r0, r1), slice(c0, c1))
             near = free_distance(free[win], cells[j] - (r0, c0), max_cost_cells=max(radii))
-            sub_blocked = blocked[win] if blocked is not None else None
             for radius in radii:
                 goal = _sighted(
-                    dist[win], near, radius, occupied, eye, sub_blocked, offset=(r0, c0)
+                    dist[win], near, radius, occupied, eye, blocked[win], offset=(r0, c0)
                 )
                 if goal is not None:
                     approach[j] = (goal, tier, float(dist[goal]))
