@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import gtsam
+import numba
 import numpy as np
 
 from explore_slam.config import GridConfig
@@ -278,71 +279,122 @@ def _placements(
     """For each grid placed at ``est`` (n, 3: its node's estimate, x y theta) with
     ``geometry`` (n, 10, :attr:`Atlas._geometry`'s rows), the affine map (2, 3) from a pixel of
     its footprint in ``window`` (offset to the footprint's corner) to its own pixel, and that
-    footprint ``(c0, r0, c1, r1)`` (int, :func:`_footprints`)."""
-    n = len(est)
-    # The grid's frame in the window's frame: frame_pose^-1 * estimate * grid_pose.
+    footprint ``(c0, r0, c1, r1)`` (int, :func:`_footprints`). Compiled
+    (:func:`_placements_kernel`): a render places a few dozen grids, for which the dozens of
+    array operations of a vectorised form cost more than the arithmetic."""
     f_inv = frame_pose.inverse()
-    t = _compose(_compose(np.array([[f_inv.x(), f_inv.y(), f_inv.theta()]]), est), geometry[:, :3])
-    # Window pixel -> window frame (metres) -> grid frame -> grid pixel.
-    res = window.resolution
-    dst_to_f = np.array(
-        [
-            [res, 0.0, window.origin[0] + 0.5 * res],
-            [0.0, res, window.origin[1] + 0.5 * res],
-            [0.0, 0.0, 1.0],
-        ]
+    return _placements_kernel(
+        np.ascontiguousarray(est, dtype=np.float64),
+        np.ascontiguousarray(geometry, dtype=np.float64),
+        f_inv.x(),
+        f_inv.y(),
+        f_inv.theta(),
+        window.resolution,
+        float(window.origin[0]),
+        float(window.origin[1]),
+        window.shape[0],
+        window.shape[1],
     )
-    c, s = np.cos(t[:, 2]), np.sin(t[:, 2])
-    f_to_k = np.zeros((n, 3, 3))
-    f_to_k[:, 0, 0], f_to_k[:, 0, 1] = c, s
-    f_to_k[:, 1, 0], f_to_k[:, 1, 1] = -s, c
-    f_to_k[:, 0, 2] = -(c * t[:, 0] + s * t[:, 1])
-    f_to_k[:, 1, 2] = s * t[:, 0] - c * t[:, 1]
-    f_to_k[:, 2, 2] = 1.0
-    gres, gx0, gy0 = geometry[:, 3], geometry[:, 4], geometry[:, 5]
-    k_to_pix = np.zeros((n, 3, 3))
-    k_to_pix[:, 0, 0] = k_to_pix[:, 1, 1] = 1.0 / gres
-    k_to_pix[:, 0, 2] = -gx0 / gres - 0.5
-    k_to_pix[:, 1, 2] = -gy0 / gres - 0.5
-    k_to_pix[:, 2, 2] = 1.0
-    m = k_to_pix @ f_to_k @ dst_to_f
-    boxes = _footprints(m, geometry[:, 6:10], *window.shape)
-    moves = m[:, :2, :].copy()
-    moves[:, :, 2] += m[:, :2, 0] * boxes[:, 0:1] + m[:, :2, 1] * boxes[:, 1:2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _placements_kernel(
+    est: np.ndarray,
+    geometry: np.ndarray,
+    fx: float,
+    fy: float,
+    fth: float,
+    res: float,
+    ox: float,
+    oy: float,
+    rows: int,
+    cols: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_placements` with the window's frame inverse ``(fx, fy, fth)``, cell size
+    ``res``, origin ``(ox, oy)`` and shape ``rows`` x ``cols``."""
+    n = est.shape[0]
+    # Window pixel -> window frame (metres).
+    dst_to_f = np.zeros((3, 3))
+    dst_to_f[0, 0] = dst_to_f[1, 1] = res
+    dst_to_f[0, 2] = ox + 0.5 * res
+    dst_to_f[1, 2] = oy + 0.5 * res
+    dst_to_f[2, 2] = 1.0
+    f_to_k = np.zeros((3, 3))
+    k_to_pix = np.zeros((3, 3))
+    moves = np.empty((n, 2, 3))
+    boxes = np.empty((n, 4), dtype=np.int64)
+    cf, sf = math.cos(fth), math.sin(fth)
+    for i in range(n):
+        # The grid's frame in the window's frame: frame_pose^-1 * estimate * grid_pose.
+        ax = fx + cf * est[i, 0] - sf * est[i, 1]
+        ay = fy + sf * est[i, 0] + cf * est[i, 1]
+        ath = fth + est[i, 2]
+        ca, sa = math.cos(ath), math.sin(ath)
+        tx = ax + ca * geometry[i, 0] - sa * geometry[i, 1]
+        ty = ay + sa * geometry[i, 0] + ca * geometry[i, 1]
+        tth = ath + geometry[i, 2]
+        # Window frame -> grid frame -> grid pixel.
+        c, s = math.cos(tth), math.sin(tth)
+        f_to_k[0, 0], f_to_k[0, 1] = c, s
+        f_to_k[1, 0], f_to_k[1, 1] = -s, c
+        f_to_k[0, 2] = -(c * tx + s * ty)
+        f_to_k[1, 2] = s * tx - c * ty
+        f_to_k[2, 2] = 1.0
+        gres = geometry[i, 3]
+        k_to_pix[0, 0] = k_to_pix[1, 1] = 1.0 / gres
+        k_to_pix[0, 2] = -geometry[i, 4] / gres - 0.5
+        k_to_pix[1, 2] = -geometry[i, 5] / gres - 0.5
+        k_to_pix[2, 2] = 1.0
+        m = _matmul3(_matmul3(k_to_pix, f_to_k), dst_to_f)
+        _footprint(m, geometry[i, 6:10], rows, cols, boxes[i])
+        for r in range(2):
+            moves[i, r, 0] = m[r, 0]
+            moves[i, r, 1] = m[r, 1]
+            moves[i, r, 2] = m[r, 2] + (m[r, 0] * boxes[i, 0] + m[r, 1] * boxes[i, 1])
     return moves, boxes
 
 
-def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """SE(2) compositions ``a * b`` of rows ``(x, y, theta)`` (broadcast: (n, 3) or (1, 3))."""
-    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
-    x = a[:, 0] + c * b[:, 0] - s * b[:, 1]
-    y = a[:, 1] + s * b[:, 0] + c * b[:, 1]
-    return np.stack([x, y, a[:, 2] + b[:, 2]], axis=1)
-
-
-def _footprints(m: np.ndarray, known: np.ndarray, rows: int, cols: int) -> np.ndarray:
-    """int (n, 4) ``(c0, r0, c1, r1)``: the window's pixels (columns ``c0:c1``, rows
-    ``r0:r1``) whose nearest grid pixel may lie in the grid's box of known cells, where ``m``
-    (n, 3, 3) maps a window pixel to a grid pixel and ``known`` (n, 4) holds each box's
-    first row, first column, end row and end column (:func:`_known_box`); the box's outer
-    cell edges mapped back, a pixel of margin for rounding, clipped to the window ``rows`` x
-    ``cols`` (empty when the box lies outside it, or is empty)."""
-    a, b, c = m[:, 0, 0:1], m[:, 0, 1:2], m[:, 0, 2:3]
-    d, e, f = m[:, 1, 0:1], m[:, 1, 1:2], m[:, 1, 2:3]
-    det = a * e - b * d
-    # The four corners (u, v) of each box: its outer cell edges, in the grid's pixels.
-    r0, c0, r1, c1 = known.T
-    u = np.stack([c0 - 0.5, c1 - 0.5], axis=1)[:, [0, 0, 1, 1]]
-    v = np.stack([r0 - 0.5, r1 - 0.5], axis=1)[:, [0, 1, 0, 1]]
-    xs = (e * (u - c) - b * (v - f)) / det
-    ys = (a * (v - f) - d * (u - c)) / det
-    out = np.empty((len(m), 4), dtype=np.int64)
-    out[:, 0] = np.maximum(np.floor(xs.min(axis=1)) - 1, 0)
-    out[:, 1] = np.maximum(np.floor(ys.min(axis=1)) - 1, 0)
-    out[:, 2] = np.minimum(np.ceil(xs.max(axis=1)) + 2, cols)
-    out[:, 3] = np.minimum(np.ceil(ys.max(axis=1)) + 2, rows)
-    out[r1 <= r0] = 0  # nothing known: nothing to add
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})
+def _matmul3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The product of two 3 x 3 matrices, each term a fused multiply-add."""
+    out = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += a[i, k] * b[k, j]
+            out[i, j] = acc
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _footprint(m: np.ndarray, known: np.ndarray, rows: int, cols: int, out: np.ndarray) -> None:
+    """``out`` (4,) ``(c0, r0, c1, r1)``: the window's pixels (columns ``c0:c1``, rows
+    ``r0:r1``) whose nearest grid pixel may lie in the grid's box of known cells, where ``m``
+    (3, 3) maps a window pixel to a grid pixel and ``known`` (4,) holds the box's first row,
+    first column, end row and end column (:func:`_known_box`); the box's outer cell edges
+    mapped back, a pixel of margin for rounding, clipped to the window ``rows`` x ``cols``
+    (empty when the box lies outside it, or is empty)."""
+    a, b, c = m[0, 0], m[0, 1], m[0, 2]
+    d, e, f = m[1, 0], m[1, 1], m[1, 2]
+    det = a * e - b * d
+    r0, c0, r1, c1 = known[0], known[1], known[2], known[3]
+    if r1 <= r0:  # nothing known: nothing to add
+        out[:] = 0
+        return
+    # The four corners (u, v) of the box: its outer cell edges, in the grid's pixels.
+    x_lo = y_lo = math.inf
+    x_hi = y_hi = -math.inf
+    for u in (c0 - 0.5, c1 - 0.5):
+        for v in (r0 - 0.5, r1 - 0.5):
+            x = (e * (u - c) - b * (v - f)) / det
+            y = (a * (v - f) - d * (u - c)) / det
+            x_lo, x_hi = min(x_lo, x), max(x_hi, x)
+            y_lo, y_hi = min(y_lo, y), max(y_hi, y)
+    out[0] = int(max(math.floor(x_lo) - 1, 0))
+    out[1] = int(max(math.floor(y_lo) - 1, 0))
+    out[2] = int(min(math.ceil(x_hi) + 2, cols))
+    out[3] = int(min(math.ceil(y_hi) + 2, rows))
 
 
 def _known_box(logodds: np.ndarray) -> tuple[int, int, int, int]:
