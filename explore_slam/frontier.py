@@ -45,6 +45,7 @@ import math
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from explore_slam.config import FrontierConfig
@@ -300,61 +301,24 @@ def _segment_cells(
     if rows_i.size == 0:
         return [], 0, 0
     res = frame.resolution
-    dx = frame.origin[0] + (cols_i + 0.5) * res - robot_xy[0]
-    dy = frame.origin[1] + (rows_i + 0.5) * res - robot_xy[1]
-    bearing = np.arctan2(dy, dx)  # radians in [-pi, pi]
-
-    # Step 4: polar histogram (bin coordinate u in [0, n_bins)).
+    # Steps 4-6 compiled (:func:`_polar_segments`): a few dozen array operations on a few
+    # hundred cells cost more in their calls than in their arithmetic.
     n_bins = max(1, math.ceil(360.0 / config.bin_deg - _EPS))
     bin_w = 2.0 * math.pi / n_bins
-    u = (bearing + math.pi) / bin_w
-    bins = np.floor(u).astype(np.int64)
-    frac = u - bins
-    bins %= n_bins  # bearing == +pi is bin 0 (the same direction as -pi)
-    non_empty = np.bincount(bins, minlength=n_bins) > 0
-
-    # Runs of non-empty bins, circularly: start bin and length in bins.
-    if non_empty.all():
-        run_start = np.zeros(1, dtype=np.int64)
-        run_len = np.full(1, n_bins, dtype=np.int64)
-    else:
-        shift = int(np.flatnonzero(~non_empty)[0]) + 1  # rotated so that it ends on an empty bin
-        rotated = np.roll(non_empty, -shift).astype(np.int8)
-        step = np.diff(np.concatenate([[0], rotated]))
-        starts = np.flatnonzero(step == 1)
-        ends = np.flatnonzero(step == -1)  # the run before a -1 ends there (the last bin is empty)
-        run_start = (starts + shift) % n_bins
-        run_len = ends - starts
-    n_runs = run_len.size
-
-    # Step 5: split wide runs into n = ceil(dtheta / max) equal angular parts (Fig. 4).
-    max_rad = math.radians(config.max_segment_deg)
-    n_parts = np.maximum(1, np.ceil(run_len * (bin_w / max_rad) - _EPS)).astype(np.int64)
-    run_of_bin = np.full(n_bins, -1, dtype=np.int64)
-    run_of_bin[(np.repeat(run_start, run_len) + _ranges(run_len)) % n_bins] = np.repeat(
-        np.arange(n_runs), run_len
+    seg_of_cell, counts, rep_of, seg_run, seg_part, run_start, run_len, n_parts = _polar_segments(
+        np.ascontiguousarray(rows_i, dtype=np.int64),
+        np.ascontiguousarray(cols_i, dtype=np.int64),
+        float(frame.origin[0]),
+        float(frame.origin[1]),
+        res,
+        float(robot_xy[0]),
+        float(robot_xy[1]),
+        n_bins,
+        bin_w,
+        math.radians(config.max_segment_deg),
     )
-    run_of_cell = run_of_bin[bins]
-    # Offset of each cell inside its run, in bins: [0, run length).
-    offset = (bins - run_start[run_of_cell]) % n_bins + frac
-    parts_c = n_parts[run_of_cell]
-    part = np.minimum(
-        np.floor(offset * parts_c / run_len[run_of_cell]).astype(np.int64), parts_c - 1
-    )
-    part_base = np.cumsum(n_parts) - n_parts
-    seg_of_cell = part_base[run_of_cell] + part
-    n_segs = int(n_parts.sum())
-    seg_run = np.repeat(np.arange(n_runs), n_parts)
-    seg_part = _ranges(n_parts)
-
-    # Step 6, Eq. 3: per segment, the cell nearest to the mean (row, col); ties go to the first
-    # cell in row-major order.
-    counts = np.bincount(seg_of_cell, minlength=n_segs)
-    safe = np.maximum(counts, 1)
-    mean_r = np.bincount(seg_of_cell, weights=rows_i, minlength=n_segs) / safe
-    mean_c = np.bincount(seg_of_cell, weights=cols_i, minlength=n_segs) / safe
-    d2 = (rows_i - mean_r[seg_of_cell]) ** 2 + (cols_i - mean_c[seg_of_cell]) ** 2
-    order_cells = np.lexsort((d2, seg_of_cell))  # stable: row-major among equal distances
+    # Each segment's cells in row-major order (a stable sort keeps the cells' order).
+    order_cells = np.argsort(seg_of_cell, kind="stable")
     bounds = np.cumsum(counts) - counts
 
     # Step 7: drop small segments (empty split parts are no segments at all).
@@ -364,8 +328,7 @@ def _segment_cells(
     segments: list[Segment] = []
     for sid in np.flatnonzero(counts >= config.min_segment_cells).tolist():
         idx = order_cells[bounds[sid] : bounds[sid] + counts[sid]]
-        rep = int(idx[0])
-        idx = np.sort(idx)  # the segment's cells in row-major order
+        rep = int(rep_of[sid])
         i = int(seg_run[sid])
         part_w = float(run_len[i]) * bin_w / float(n_parts[i])
         a_min = -math.pi + float(run_start[i]) * bin_w + float(seg_part[sid]) * part_w
@@ -385,6 +348,122 @@ def _segment_cells(
         )
     segments.sort(key=lambda s: (s.angle_min_rad, s.representative))
     return segments, n_dropped, n_dropped_cells
+
+
+@numba.njit(cache=True, nogil=True)
+def _polar_segments(
+    rows_i: np.ndarray,
+    cols_i: np.ndarray,
+    ox: float,
+    oy: float,
+    res: float,
+    rx: float,
+    ry: float,
+    n_bins: int,
+    bin_w: float,
+    max_rad: float,
+) -> tuple[
+    np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray
+]:
+    """Steps 4-6 of :func:`segment_frontiers` on the cells ``rows_i``, ``cols_i`` (int
+    ``(n,)``, row-major) of a frame with origin ``(ox, oy)`` and cell size ``res``, the robot
+    at ``(rx, ry)``: ``n_bins`` bins of ``bin_w`` radians from -pi, runs split into parts no
+    wider than ``max_rad``.
+
+    Returns each cell's segment ``(n,)``; per segment (the parts of every run, in run
+    order) its cell count, its representative (the index of the cell nearest to the mean
+    ``(row, col)`` of its cells, the first in row-major order among equals; -1 if empty),
+    its run and its part in the run; per run its start bin, its length in bins and its
+    number of parts."""
+    n = rows_i.size
+    bins = np.empty(n, dtype=np.int64)
+    frac = np.empty(n)
+    non_empty = np.zeros(n_bins, dtype=np.bool_)
+    # Step 4: polar histogram (bin coordinate u in [0, n_bins)).
+    for i in range(n):
+        dx = ox + (cols_i[i] + 0.5) * res - rx
+        dy = oy + (rows_i[i] + 0.5) * res - ry
+        u = (math.atan2(dy, dx) + math.pi) / bin_w
+        b = math.floor(u)
+        frac[i] = u - b
+        b %= n_bins  # bearing == +pi is bin 0 (the same direction as -pi)
+        bins[i] = b
+        non_empty[b] = True
+    # Runs of non-empty bins, circularly: start bin and length in bins.
+    first_empty = -1
+    for b in range(n_bins):
+        if not non_empty[b]:
+            first_empty = b
+            break
+    if first_empty < 0:
+        run_start = np.zeros(1, dtype=np.int64)
+        run_len = np.full(1, n_bins, dtype=np.int64)
+    else:
+        # Rotated so that it ends on an empty bin: every run has its end.
+        shift = first_empty + 1
+        starts = np.empty(n_bins, dtype=np.int64)
+        lens = np.empty(n_bins, dtype=np.int64)
+        n_runs = 0
+        prev = False
+        for k in range(n_bins):
+            b = (k + shift) % n_bins
+            cur = non_empty[b]
+            if cur and not prev:
+                starts[n_runs] = b
+                lens[n_runs] = 0
+                n_runs += 1
+            if cur:
+                lens[n_runs - 1] += 1
+            prev = cur
+        run_start = starts[:n_runs].copy()
+        run_len = lens[:n_runs].copy()
+    n_runs = run_len.size
+    # Step 5: split wide runs into n = ceil(dtheta / max) equal angular parts (Fig. 4).
+    n_parts = np.empty(n_runs, dtype=np.int64)
+    part_base = np.empty(n_runs, dtype=np.int64)
+    run_of_bin = np.full(n_bins, -1, dtype=np.int64)
+    n_segs = 0
+    per = bin_w / max_rad
+    for r in range(n_runs):
+        n_parts[r] = int(max(1.0, math.ceil(run_len[r] * per - _EPS)))
+        part_base[r] = n_segs
+        n_segs += n_parts[r]
+        for j in range(run_len[r]):
+            run_of_bin[(run_start[r] + j) % n_bins] = r
+    seg_run = np.empty(n_segs, dtype=np.int64)
+    seg_part = np.empty(n_segs, dtype=np.int64)
+    for r in range(n_runs):
+        for p in range(n_parts[r]):
+            seg_run[part_base[r] + p] = r
+            seg_part[part_base[r] + p] = p
+    seg_of_cell = np.empty(n, dtype=np.int64)
+    counts = np.zeros(n_segs, dtype=np.int64)
+    sum_r = np.zeros(n_segs)
+    sum_c = np.zeros(n_segs)
+    for i in range(n):
+        r = run_of_bin[bins[i]]
+        # Offset of the cell inside its run, in bins: [0, run length).
+        offset = (bins[i] - run_start[r]) % n_bins + frac[i]
+        pc = n_parts[r]
+        part = min(int(math.floor(offset * pc / run_len[r])), pc - 1)
+        sid = part_base[r] + part
+        seg_of_cell[i] = sid
+        counts[sid] += 1
+        sum_r[sid] += rows_i[i]
+        sum_c[sid] += cols_i[i]
+    # Step 6, Eq. 3: per segment, the cell nearest to the mean (row, col).
+    rep = np.full(n_segs, -1, dtype=np.int64)
+    best = np.full(n_segs, math.inf)
+    for i in range(n):
+        sid = seg_of_cell[i]
+        k = max(counts[sid], 1)
+        er = rows_i[i] - sum_r[sid] / k
+        ec = cols_i[i] - sum_c[sid] / k
+        d2 = er * er + ec * ec
+        if d2 < best[sid]:
+            best[sid] = d2
+            rep[sid] = i
+    return seg_of_cell, counts, rep, seg_run, seg_part, run_start, run_len, n_parts
 
 
 # ---------------------------------------------------------------------------- pipeline

@@ -515,6 +515,8 @@ def test_segments_partition_the_kept_frontier(
     for s in res.segments:
         assert s.cells.dtype.kind == "i" and s.cells.shape[1] == 2
         assert len(s.cells) >= cfg.min_segment_cells
+        flat = s.cells[:, 0] * g.shape[1] + s.cells[:, 1]
+        assert (np.diff(flat) > 0).all()  # row-major order
         assert s.representative in {tuple(c) for c in s.cells.tolist()}
         mean = s.cells.mean(axis=0)
         d2 = ((s.cells - mean) ** 2).sum(axis=1)
