@@ -571,6 +571,42 @@ def test_kept_masks_arrival_window_and_paths_equal_fresh_ones(
     assert seen["masks"] > 0 and seen["windows"] > 0 and seen["paths"] > 0
 
 
+def test_children_the_first_mask_reaches_make_no_looser_mask(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # A window's masks are made lazily, most cautious first (_safe_masks): planning to
+    # children that the first mask reaches must not make the next, which costs as much;
+    # a goal only a looser mask reaches makes exactly the masks up to that one.
+    import explore_slam.strategies.local_tree as lt
+
+    made: list[str] = []
+    tiers = lt.safe_masks
+
+    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        for name, mask in tiers(*args, **kwargs):
+            made.append(name)
+            yield name, mask
+
+    monkeypatch.setattr(lt, "safe_masks", counted)
+    strat = LocalTreeStrategy(parse_config({"world": "tiny", "grid": {"resolution_m": 0.05}}))
+    # Two free rooms (columns 0-39 and 80-119) joined by a corridor half a metre wide with
+    # unknown cells on both sides: the disc fits through it, but not with the clearance the
+    # known-space masks keep off unknown cells.
+    logodds = np.zeros((80, 120), dtype=np.float32)
+    logodds[:, :40] = logodds[:, 80:] = strat.cfg.grid.l_free
+    logodds[35:45, 40:80] = strat.cfg.grid.l_free
+    window = OccupancyGrid(logodds, GridFrame(0.05, (0.0, 0.0), (80, 120)), strat.cfg.grid)
+    start, goals = (1.0, 2.0), [(1.5, 2.0), (1.0, 3.0)]
+    paths = strat._plan_many(window, start, goals, [None, None])
+    assert all(p is not None for p in paths)
+    assert made == ["known space"]
+    far_room = (5.0, 2.0)
+    paths = strat._plan_many(window, start, [*goals, far_room], [None, None, None])
+    assert paths[2] is not None and paths[2].length_m > 3.5
+    assert made[-1] != "known space" and len(made) == len(set(made))
+    assert strat._masks is not None and len(strat._masks[1]) == len(made)
+
+
 def test_neighbours_are_registered_by_the_shared_front_end(monkeypatch: pytest.MonkeyPatch) -> None:
     # The nearby nodes of an arrival are registered as every planner registers them
     # (FrontEnd.register_with: ICP from the graph's prediction, gated), with at most

@@ -1197,10 +1197,10 @@ class LocalTreeStrategy(Strategy):
         reaches it, one field per mask."""
         radius = self.cfg.motion.robot_radius_m
         out: list[Path | None] = [None] * len(goals)
+        if not goals:
+            return out
         for _, mask in self._safe_masks(window):
             todo = [i for i, p in enumerate(out) if p is None]
-            if not todo:
-                break
             found = plan_many(
                 window,
                 start,
@@ -1212,6 +1212,8 @@ class LocalTreeStrategy(Strategy):
             )
             for i, path in zip(todo, found, strict=True):
                 out[i] = path
+            if all(p is not None for p in out):
+                break  # before the next mask is made: a window's looser masks cost as much
         return out
 
     def _up(
