@@ -571,6 +571,40 @@ def test_kept_masks_arrival_window_and_paths_equal_fresh_ones(
     assert seen["masks"] > 0 and seen["windows"] > 0 and seen["paths"] > 0
 
 
+def test_the_map_db_follows_the_graph_before_children_are_looked_for(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The arrival's registrations move poses one after another and the map DB follows them
+    # once, when they are all in: by the time the node's frontiers are rendered, every node's
+    # place in the map DB must be the graph's estimate (to the DB's tolerance, MOVED_M).
+    from explore_slam.slam.pose_graph import MOVED_M, MOVED_RAD
+
+    seen = {"checked": 0, "due": 0}
+    register = LocalTreeStrategy._register_children
+    register_leg = LocalTreeStrategy._register_leg
+
+    def checked_leg(self, node, key, scan, info):  # type: ignore[no-untyped-def]
+        register_leg(self, node, key, scan, info)
+        seen["due"] += int(self._refresh_due)
+
+    def checked(self, node, info, revisit=False):  # type: ignore[no-untyped-def]
+        est = self.graph.pose_array()
+        for n in self._placed_nodes:
+            got = self.atlas.estimate(n)
+            want = est[self.node_key[n]]
+            assert abs(got.x() - want[0]) <= MOVED_M and abs(got.y() - want[1]) <= MOVED_M
+            turn = math.remainder(got.theta() - want[2], 2 * math.pi)
+            assert abs(turn) <= MOVED_RAD * (1 + 1e-6)
+        seen["checked"] += 1
+        return register(self, node, info, revisit)
+
+    monkeypatch.setattr(LocalTreeStrategy, "_register_children", checked)
+    monkeypatch.setattr(LocalTreeStrategy, "_register_leg", checked_leg)
+    res, _ = _run({"world": "tiny", "start": 1, "noise": "default", "seed": 1})
+    assert res.result["status"] == "complete"
+    assert seen["checked"] > 5 and seen["due"] > 0
+
+
 def test_children_the_first_mask_reaches_make_no_looser_mask(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

@@ -182,6 +182,9 @@ class LocalTreeStrategy(Strategy):
         self._placed_nodes: list[int] = []
         self._placed_keys = np.zeros(0, dtype=np.int64)
         self._placed = np.zeros((0, 3))
+        self._refresh_due = False
+        """The pose graph has moved poses since the map DB last followed it (:meth:`_refresh`),
+        which is brought up to it before anything is rendered (:meth:`_visit_new`)."""
         self._local_half = config.sensor.max_range_m + 2 * self.res
         self._step = 0
         self._last_scan: Scan | None = None
@@ -383,6 +386,8 @@ class LocalTreeStrategy(Strategy):
         # The leg's odometry went into the graph with the first match that added a factor
         # (the matches are predicted without it, PoseGraph.catch_up); with none, it goes now.
         self._optimize()
+        if self._refresh_due:
+            self._refresh()
         self._register_children(node, info)
 
     def _cross_check_maps(self, node: int) -> set[int]:
@@ -685,7 +690,11 @@ class LocalTreeStrategy(Strategy):
             return
         self.graph.add_loop(self.node_key[parent], key, match.pose, match.covariance, match.floor)
         self.graph.optimize()
-        self._refresh()
+        # The map DB follows once the arrival's registrations are all in (one pass over the
+        # graph's poses instead of one after each): until then only the matches read poses,
+        # from the graph itself (the DB's positions only narrow the candidates, by a margin
+        # of a local map's reach).
+        self._refresh_due = True
         info.extra["leg_match_score"] = match.score
 
     @timed(SLAM)
@@ -898,6 +907,7 @@ class LocalTreeStrategy(Strategy):
         nodes near it; the rest of a large map stays put), so the work follows the
         correction, not the size of the map.
         """
+        self._refresh_due = False
         if not self._placed_nodes:
             return
         est = self.graph.pose_array()[self._placed_keys]
