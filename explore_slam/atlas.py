@@ -201,13 +201,7 @@ class Atlas:
 
     def nodes_near(self, center: gtsam.Pose2, radius_m: float) -> list[int]:
         """Nodes (sorted) whose grids may reach within ``radius_m`` of ``center``'s position."""
-        reach = radius_m + self._reach
-        dx = self._est[:, 0] - center.x()
-        dy = self._est[:, 1] - center.y()
-        # The box around the centre first (a distance is never below either of its legs),
-        # then the distance itself for the few in it: the same nodes at a third of the cost.
-        box = np.flatnonzero((np.abs(dx) <= reach) & (np.abs(dy) <= reach))
-        idx = box[np.hypot(dx[box], dy[box]) <= reach[box]]
+        idx = _within_reach(self._est, self._reach, center.x(), center.y(), float(radius_m))
         return np.sort(self._ids[idx]).tolist()
 
     def maps_near(self, center: gtsam.Pose2, radius_m: float) -> set[int]:
@@ -271,6 +265,26 @@ class Atlas:
         half_diag = math.hypot(xmax - xmin, ymax - ymin) / 2
         nodes = self._members_near(map_ids, gtsam.Pose2(center[0], center[1], 0.0), half_diag)
         return self._render(nodes, None, frame_pose, window)
+
+
+@numba.njit(cache=True, nogil=True)
+def _within_reach(
+    est: np.ndarray, reach: np.ndarray, x: float, y: float, radius: float
+) -> np.ndarray:
+    """Rows of ``est`` (n, 3: x, y, theta) within ``radius + reach[row]`` of ``(x, y)``: the
+    nodes whose grids may reach within ``radius`` (:meth:`Atlas.nodes_near`). The box around
+    the point first (a distance is never below either of its legs), the distance itself only
+    for the rows in it. Compiled: a call costs its rows, not a dozen array passes over them."""
+    out = np.empty(est.shape[0], dtype=np.int64)
+    n = 0
+    for i in range(est.shape[0]):
+        r = radius + reach[i]
+        dx = est[i, 0] - x
+        dy = est[i, 1] - y
+        if abs(dx) <= r and abs(dy) <= r and math.hypot(dx, dy) <= r:
+            out[n] = i
+            n += 1
+    return out[:n]
 
 
 def _placements(
