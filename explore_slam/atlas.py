@@ -293,7 +293,7 @@ def _placements(
     """For each grid placed at ``est`` (n, 3: its node's estimate, x y theta) with
     ``geometry`` (n, 10, :attr:`Atlas._geometry`'s rows), the affine map (2, 3) from a pixel of
     its footprint in ``window`` (offset to the footprint's corner) to its own pixel, and that
-    footprint ``(c0, r0, c1, r1)`` (int, :func:`_footprints`). Compiled
+    footprint ``(c0, r0, c1, r1)`` (int, :func:`_footprint`). Compiled
     (:func:`_placements_kernel`): a render places a few dozen grids, for which the dozens of
     array operations of a vectorised form cost more than the arithmetic."""
     f_inv = frame_pose.inverse()

@@ -261,12 +261,6 @@ def _wrap(angle: float) -> float:
     return -math.pi if a >= math.pi - _EPS else a
 
 
-def _ranges(lengths: np.ndarray) -> np.ndarray:
-    """``concatenate([arange(n) for n in lengths])`` without a Python loop."""
-    total = int(lengths.sum())
-    return np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-
-
 def segment_frontiers(
     mask: np.ndarray,
     frame: GridFrame,
