@@ -42,7 +42,7 @@ import cv2
 import numpy as np
 
 from explore_slam.config import FrontierConfig, NavigationConfig
-from explore_slam.grid import FREE, OCCUPIED, UNKNOWN
+from explore_slam.grid import FREE, OCCUPIED, UNKNOWN, box_around
 from explore_slam.navigation import (
     START_SNAP_M,
     clear_of,
@@ -321,7 +321,7 @@ def check_completion(
             # step moves one row or column at most), so the group's free distance and its
             # candidates are those of a window around it: the work follows the group, not
             # the size of the map.
-            r0, r1, c0, c1 = _around(cells[j], math.ceil(max(radii)) + 1, tri.shape)
+            r0, r1, c0, c1 = box_around(cells[j], math.ceil(max(radii)) + 1, tri.shape)
             win = (slice(r0, r1), slice(c0, c1))
             near = free_distance(free[win], cells[j] - (r0, c0), max_cost_cells=max(radii))
             for radius in radii:
@@ -347,14 +347,6 @@ def check_completion(
             )
         )
     return Completion(groups, fields, (int(robot_rc[0]), int(robot_rc[1])))
-
-
-def _around(cells: np.ndarray, margin: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
-    """Half-open ``(r0, r1, c0, c1)``: the bounding box of ``cells`` ``(k, 2)`` grown by
-    ``margin`` cells, clipped to ``shape``."""
-    lo = np.maximum(cells.min(axis=0) - margin, 0)
-    hi = np.minimum(cells.max(axis=0) + margin + 1, shape)
-    return int(lo[0]), int(hi[0]), int(lo[1]), int(hi[1])
 
 
 def _representative(cells: np.ndarray) -> tuple[int, int]:

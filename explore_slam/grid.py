@@ -32,6 +32,14 @@ def transform_xy(pose: gtsam.Pose2, xy: np.ndarray) -> np.ndarray:
     return np.asarray(pts @ m[:2, :2].T + m[:2, 2]).reshape(-1, 2)
 
 
+def box_around(cells: np.ndarray, margin: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """Half-open ``(r0, r1, c0, c1)``: the bounding box of ``cells`` ``(k, 2)`` (rows and
+    columns, at least one) grown by ``margin`` cells, clipped to ``shape``."""
+    lo = np.maximum(cells.min(axis=0) - margin, 0)
+    hi = np.minimum(cells.max(axis=0) + margin + 1, shape)
+    return int(lo[0]), int(hi[0]), int(lo[1]), int(hi[1])
+
+
 def finite_points(xy: np.ndarray) -> np.ndarray:
     """The rows of ``xy`` (any shape that holds ``(N, 2)`` points) with both coordinates
     finite, as a C-contiguous float64 ``(M, 2)`` array (a view of ``xy`` when it is one

@@ -334,7 +334,8 @@ def test_an_approach_found_in_a_window_around_its_group_is_the_whole_maps() -> N
     # The free distance from a group is bounded by the widest goal tolerance, so a window
     # that much larger than the group holds every candidate: the approach _sighted finds
     # there is the one it finds on the whole map, ties and lines of sight included.
-    from explore_slam.completion import _around, _sighted
+    from explore_slam.completion import _sighted
+    from explore_slam.grid import box_around
     from explore_slam.navigation import distance_field, free_distance, goal_radii
 
     radii = goal_radii(NAV, RES)
@@ -350,7 +351,7 @@ def test_an_approach_found_in_a_window_around_its_group_is_the_whole_maps() -> N
         for g in comp.groups:
             eye = (int(g.cells[len(g.cells) // 2, 0]), int(g.cells[len(g.cells) // 2, 1]))
             whole = free_distance(free, g.cells, max_cost_cells=max(radii))
-            r0, r1, c0, c1 = _around(g.cells, margin, tri.shape)
+            r0, r1, c0, c1 = box_around(g.cells, margin, tri.shape)
             win = (slice(r0, r1), slice(c0, c1))
             part = free_distance(free[win], g.cells - (r0, c0), max_cost_cells=max(radii))
             assert np.array_equal(part, whole[win])

@@ -48,7 +48,7 @@ from explore_slam.frontier import (
     lattice_offset,
     segment_frontiers,
 )
-from explore_slam.grid import GridFrame, OccupancyGrid, transform_xy
+from explore_slam.grid import GridFrame, OccupancyGrid, box_around, transform_xy
 from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
 from explore_slam.slam.frontend import FrontEnd, LaserLeg
@@ -1035,8 +1035,7 @@ class LocalTreeStrategy(Strategy):
             return out
         rows, cols = window.shape
         grow = 2  # the 5 x 5 neighbourhood read at each cell
-        r0, c0 = (int(v) for v in np.maximum(cells.min(axis=0) - grow, 0))
-        r1, c1 = (int(v) for v in np.minimum(cells.max(axis=0) + grow + 1, (rows, cols)))
+        r0, r1, c0, c1 = box_around(cells, grow, (rows, cols))
         pad = context_cells(self.cfg.frontier)  # what the frontier test reads around them
         s0, t0 = max(r0 - pad, 0), max(c0 - pad, 0)
         s1, t1 = min(r1 + pad, rows), min(c1 + pad, cols)
@@ -1487,8 +1486,7 @@ def _grown(shape: tuple[int, int], rc: np.ndarray, r: int) -> np.ndarray:
         return mask.view(bool)
     mask[rc[:, 0], rc[:, 1]] = 1
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    r0, c0 = (int(v) for v in np.maximum(rc.min(axis=0) - r, 0))
-    r1, c1 = (int(v) for v in np.minimum(rc.max(axis=0) + r + 1, shape))
+    r0, r1, c0, c1 = box_around(rc, r, shape)
     mask[r0:r1, c0:c1] = cv2.dilate(mask[r0:r1, c0:c1], kernel)
     return mask.view(bool)
 
