@@ -389,11 +389,12 @@ def test_pose_array_follows_isam2_through_relinearisations() -> None:
     assert reads > 100
 
 
-def test_no_extra_update_is_made_once_nothing_is_left_to_relinearise() -> None:
-    """An extra ISAM2 update after a loop is skipped once no Gauss-Newton step reaches the
-    relinearisation threshold: it would change nothing. The estimate is the same, bit for
-    bit, as ISAM2 making every extra update until the loop's keys stop moving, with fewer
-    updates."""
+def test_the_extra_updates_after_a_loop_are_isam2_updated_until_the_loop_keys_settle() -> None:
+    """After a loop, the graph makes ISAM2's extra updates until the loop's keys stop moving,
+    and nothing else: the estimate is the same, bit for bit, as a plain ISAM2 fed the same
+    factors and updated the same way, with as many updates. Whether an update would change
+    anything is not foreseen by reading every key's step (that read costs the graph's size;
+    such an update costs microseconds and changes nothing, as the next test shows)."""
     rng = np.random.default_rng(8)
     g = PoseGraph(_cfg())
     params = gtsam.ISAM2Params()
@@ -416,6 +417,7 @@ def test_no_extra_update_is_made_once_nothing_is_left_to_relinearise() -> None:
     values = gtsam.Values()
     values.insert(0, gtsam.Pose2())
     ref.update(factors, values)
+    made["plain"] += 1  # the prior's
     for k, leg, loops in _drifting_graph_steps(rng, 250):
         g.add_odometry(k - 1, k, leg, 0.5)
         for i, m in loops:
@@ -441,7 +443,50 @@ def test_no_extra_update_is_made_once_nothing_is_left_to_relinearise() -> None:
         assert g._isam is not None
         mine = gtsam.utilities.extractPose2(g._isam.calculateEstimate())
         np.testing.assert_array_equal(mine, gtsam.utilities.extractPose2(ref.calculateEstimate()))
-    assert made["graph"] < made["plain"]
+    assert made["graph"] == made["plain"]
+
+
+def test_an_update_with_no_step_past_the_relinearisation_threshold_changes_nothing() -> None:
+    """The premise of the extra updates (:meth:`PoseGraph.optimize`): once no key's
+    Gauss-Newton step reaches ISAM2's relinearisation threshold, an update without new
+    factors relinearises nothing, and the estimate and the steps stay as they are, bit for
+    bit. Before that (right after a loop), an update does move the estimate."""
+    rng = np.random.default_rng(5)
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
+    params.relinearizeSkip = 1
+    params.enablePartialRelinearizationCheck = True
+    isam = gtsam.ISAM2(params)
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05, 0.05, 0.02]))
+    factors = gtsam.NonlinearFactorGraph()
+    factors.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(), noise))
+    values = gtsam.Values()
+    values.insert(0, gtsam.Pose2())
+    isam.update(factors, values)
+    guess = gtsam.Pose2()
+    idle = moved = 0
+    for k, leg, loops in _drifting_graph_steps(rng, 300):
+        factors = gtsam.NonlinearFactorGraph()
+        factors.add(gtsam.BetweenFactorPose2(k - 1, k, leg, noise))
+        for i, m in loops:
+            factors.add(gtsam.BetweenFactorPose2(i, k, m, noise))
+        guess = isam.calculateEstimatePose2(k - 1).compose(leg)
+        values = gtsam.Values()
+        values.insert(k, guess)
+        isam.update(factors, values)
+        keys = list(range(k + 1))
+        for _ in range(ISAM2_MAX_EXTRA_UPDATES if loops else 0):
+            steps = np.asarray(isam.getDelta().vector(keys))
+            before = gtsam.utilities.extractPose2(isam.calculateEstimate())
+            isam.update()
+            after = gtsam.utilities.extractPose2(isam.calculateEstimate())
+            if float(np.abs(steps).max()) < ISAM2_RELINEARIZE_THRESHOLD:
+                np.testing.assert_array_equal(after, before)
+                np.testing.assert_array_equal(np.asarray(isam.getDelta().vector(keys)), steps)
+                idle += 1
+                break
+            moved += int(not np.array_equal(after, before))
+    assert idle > 10 and moved > 10
 
 
 def test_a_key_added_by_odometry_alone_is_predicted_without_an_optimisation() -> None:

@@ -295,12 +295,14 @@ class PoseGraph:
             self._update(self._new_factors, self._new_values)
             if self._loop_keys:
                 # Convergence is watched at the loop factors' keys, where the correction is
-                # largest, so the check costs the same however large the graph is.
+                # largest, so the check costs the same however large the graph is. An extra
+                # update that has nothing to relinearise changes nothing and costs a few
+                # microseconds (ISAM2 looks for steps past the threshold from the root of its
+                # tree down, :attr:`ISAM2Params.enablePartialRelinearizationCheck`), far less
+                # than reading every key's step to foresee it, which costs the graph's size.
                 watch = sorted(self._loop_keys)
                 prev = self._watched(watch)
                 for _ in range(ISAM2_MAX_EXTRA_UPDATES):
-                    if self._converged():  # (the steps read are kept for pose_array())
-                        break
                     self._update()
                     cur = self._watched(watch)
                     if _max_step(prev, cur) < ISAM2_CONVERGED_STEP:
@@ -545,13 +547,6 @@ class PoseGraph:
             result = self._isam.update(factors, values)
         self._marked.update(result.getMarkedKeys())
         self._steps = None
-
-    def _converged(self) -> bool:
-        """Whether another ISAM2 update without new factors would change nothing: it
-        relinearises only the keys whose Gauss-Newton step reaches the relinearisation
-        threshold, and with none there is nothing to re-eliminate."""
-        steps = self._step_rows()
-        return steps.size == 0 or float(np.abs(steps).max()) < ISAM2_RELINEARIZE_THRESHOLD
 
     def _contiguous(self) -> bool:
         """Whether the keys are ``0 .. n-1`` (as the strategies number arrivals) with those
