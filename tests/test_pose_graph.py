@@ -389,6 +389,15 @@ def test_pose_array_follows_isam2_through_relinearisations() -> None:
     assert reads > 100
 
 
+def _plain_isam2() -> gtsam.ISAM2:
+    """An ISAM2 with the parameters :class:`PoseGraph` gives its own."""
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
+    params.relinearizeSkip = 1
+    params.enablePartialRelinearizationCheck = True
+    return gtsam.ISAM2(params)
+
+
 def test_the_extra_updates_after_a_loop_are_isam2_updated_until_the_loop_keys_settle() -> None:
     """After a loop, the graph makes ISAM2's extra updates until the loop's keys stop moving,
     and nothing else: the estimate is the same, bit for bit, as a plain ISAM2 fed the same
@@ -397,11 +406,7 @@ def test_the_extra_updates_after_a_loop_are_isam2_updated_until_the_loop_keys_se
     such an update costs microseconds and changes nothing, as the next test shows)."""
     rng = np.random.default_rng(8)
     g = PoseGraph(_cfg())
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
-    params.relinearizeSkip = 1
-    params.enablePartialRelinearizationCheck = True
-    ref = gtsam.ISAM2(params)
+    ref = _plain_isam2()
     made = {"graph": 0, "plain": 0}
     update = g._update
 
@@ -452,18 +457,13 @@ def test_an_update_with_no_step_past_the_relinearisation_threshold_changes_nothi
     factors relinearises nothing, and the estimate and the steps stay as they are, bit for
     bit. Before that (right after a loop), an update does move the estimate."""
     rng = np.random.default_rng(5)
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
-    params.relinearizeSkip = 1
-    params.enablePartialRelinearizationCheck = True
-    isam = gtsam.ISAM2(params)
+    isam = _plain_isam2()
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05, 0.05, 0.02]))
     factors = gtsam.NonlinearFactorGraph()
     factors.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(), noise))
     values = gtsam.Values()
     values.insert(0, gtsam.Pose2())
     isam.update(factors, values)
-    guess = gtsam.Pose2()
     idle = moved = 0
     for k, leg, loops in _drifting_graph_steps(rng, 300):
         factors = gtsam.NonlinearFactorGraph()
