@@ -142,7 +142,7 @@ class Atlas:
             for k, pose_mi_k in mi.poses.items():
                 m1.poses[k] = tr.compose(pose_mi_k)
                 self.node_map[k] = m1.id
-                self._place(k)
+            self._place_members(m1.id, list(mi.poses))
             del self.maps[mi_id]
             del self.frame_pose[mi_id]
         return m1.id
@@ -176,12 +176,20 @@ class Atlas:
                 ref_inv = self.frame_pose[mid].inverse()
                 for k in ks:
                     m.poses[k] = ref_inv.compose(estimates[k])
-            for k in ks:
-                self._place(k)
+            self._place_members(mid, ks)
 
     def _place(self, node_id: int) -> None:
         est = self.estimate(node_id)
         self._est[self._index[node_id]] = (est.x(), est.y(), est.theta())
+
+    def _place_members(self, map_id: int, nodes: list[int]) -> None:
+        """:meth:`_place` of ``nodes``, members of map ``map_id``, in one write."""
+        if not nodes:
+            return
+        frame, poses = self.frame_pose[map_id], self.maps[map_id].poses
+        rows = [self._index[k] for k in nodes]
+        placed = [frame.compose(poses[k]) for k in nodes]
+        self._est[rows] = [(e.x(), e.y(), e.theta()) for e in placed]
 
     # ------------------------------------------------------------ rendering
     def members_near(

@@ -16,6 +16,7 @@ import math
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Protocol, runtime_checkable
 
 import gtsam
 import numpy as np
@@ -66,6 +67,15 @@ class FrontierTree:
     def __init__(self) -> None:
         self.nodes: dict[int, Node] = {}
         self._plus: dict[tuple[int, int], float] = {}
+        self._adj: dict[int, dict[int, float]] = {}
+        """Edge+ by node: each neighbour with the edge's distance, in the order the edges were
+        first recorded (as :attr:`_plus` lists them), kept as edges are recorded, so a search
+        does not rebuild it from every edge."""
+        # Edge+ as arrays (rows in the order of :attr:`_plus`): both ends and the distance,
+        # for the heuristic's scale (:meth:`_heuristic_scale`) without a loop over the edges.
+        self._ends = np.zeros((0, 2), dtype=np.int64)
+        self._dist = np.zeros(0)
+        self._row: dict[tuple[int, int], int] = {}
         self._next_id = 1
 
     # ------------------------------------------------------------- building
@@ -113,7 +123,17 @@ class FrontierTree:
         """Record an actual traversal between nodes i and j (Edge+ adjacency, symmetric)."""
         key = (min(i, j), max(i, j))
         old = self._plus.get(key)
-        self._plus[key] = distance_m if old is None else min(old, distance_m)
+        d = distance_m if old is None else min(old, distance_m)
+        self._plus[key] = d
+        self._adj.setdefault(key[0], {})[key[1]] = d
+        self._adj.setdefault(key[1], {})[key[0]] = d
+        row = self._row.get(key)
+        if row is None:
+            self._row[key] = len(self._dist)
+            self._ends = np.vstack([self._ends, key])
+            self._dist = np.append(self._dist, d)
+        else:
+            self._dist[row] = d
 
     # -------------------------------------------------------------- queries
     def __len__(self) -> int:
@@ -186,32 +206,27 @@ class FrontierTree:
     ) -> list[int] | None:
         """A* over Edge+ (Sec. 4.2.1): the shortest node sequence start -> goal.
 
-        ``positions`` gives node positions (metres) for the straight-line heuristic;
+        ``positions`` gives node positions (metres) for the straight-line heuristic (a
+        :class:`PositionTable` gives them for many nodes at once as well);
         ``skip`` leaves one edge out (the leg just travelled, so a loop is not trivial).
         """
-        adj: dict[int, list[tuple[int, float]]] = {}
-        # The straight line is a lower bound of Edge+ only where an edge is at least as long
-        # as the line between its ends' positions; estimated positions can break that (drift,
-        # a corrected graph), so the heuristic is scaled down until it is consistent again
-        # (0, i.e. Dijkstra, if an edge end has no position). Keeps the result the shortest.
-        scale = 1.0
-        for (a, b), d in self._plus.items():
-            if skip is not None and {a, b} == set(skip):
-                continue
-            adj.setdefault(a, []).append((b, d))
-            adj.setdefault(b, []).append((a, d))
-            if a not in positions or b not in positions:
-                scale = 0.0
-            else:
-                line = math.dist(positions[a], positions[b])
-                if line > d:
-                    scale = min(scale, d / line)
+        skipped = None if skip is None else (min(skip), max(skip))
+        adj = self._adj
+        h: Callable[[int], float]
+        if isinstance(positions, PositionTable):
+            # Every node's position read at once, for the scale and the heuristic alike.
+            xy, has = positions.xy_of(np.arange(self._next_id))
+            scale = self._heuristic_scale(positions, skipped, (xy, has))
+            line = np.hypot(xy[:, 0] - xy[goal, 0], xy[:, 1] - xy[goal, 1])
+            h = np.where(has & has[goal], scale * line, 0.0).tolist().__getitem__
+        else:
+            scale = self._heuristic_scale(positions, skipped)
 
-        def h(k: int) -> float:
-            if k not in positions or goal not in positions:
-                return 0.0
-            (x0, y0), (x1, y1) = positions[k], positions[goal]
-            return scale * math.hypot(x1 - x0, y1 - y0)
+            def h(k: int) -> float:
+                if k not in positions or goal not in positions:
+                    return 0.0
+                (x0, y0), (x1, y1) = positions[k], positions[goal]
+                return scale * math.hypot(x1 - x0, y1 - y0)
 
         best = {start: 0.0}
         came: dict[int, int] = {}
@@ -227,13 +242,71 @@ class FrontierTree:
                     seq.append(came[seq[-1]])
                 return seq[::-1]
             closed.add(k)
-            for nb, d in adj.get(k, []):
+            for nb, d in adj.get(k, {}).items():
+                if skipped is not None and (min(k, nb), max(k, nb)) == skipped:
+                    continue
                 ng = g + d
                 if ng < best.get(nb, math.inf):
                     best[nb] = ng
                     came[nb] = k
                     heapq.heappush(heap, (ng + h(nb), ng, nb))
         return None
+
+    def _heuristic_scale(
+        self,
+        positions: Mapping[int, tuple[float, float]],
+        skipped: tuple[int, int] | None,
+        table: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> float:
+        """The factor that keeps the straight-line heuristic of :meth:`shortest_sequence`
+        consistent: the straight line is a lower bound of Edge+ only where an edge is at least
+        as long as the line between its ends' positions, and estimated positions can break
+        that (drift, a corrected graph), so the heuristic is scaled down until it holds on
+        every edge (0, i.e. Dijkstra, if an edge end has no position). Keeps the result the
+        shortest. Every edge but ``skipped`` counts; with a :class:`PositionTable` the ends
+        are looked up all at once (or in ``table``: ``xy_of`` of every node id, read
+        already)."""
+        if not len(self._dist):
+            return 1.0
+        keep = np.ones(len(self._dist), dtype=bool)
+        if skipped is not None and skipped in self._row:
+            keep[self._row[skipped]] = False
+        ends, dist = self._ends[keep], self._dist[keep]
+        if table is not None or isinstance(positions, PositionTable):
+            if table is None:
+                assert isinstance(positions, PositionTable)
+                table = positions.xy_of(np.arange(self._next_id))
+            xy, has = table
+            xy_a, has_a, xy_b, has_b = (
+                xy[ends[:, 0]],
+                has[ends[:, 0]],
+                xy[ends[:, 1]],
+                has[ends[:, 1]],
+            )
+            if not (has_a.all() and has_b.all()):
+                return 0.0
+            line = np.hypot(xy_a[:, 0] - xy_b[:, 0], xy_a[:, 1] - xy_b[:, 1])
+            longer = line > dist
+            return float(min(1.0, (dist[longer] / line[longer]).min())) if longer.any() else 1.0
+        scale = 1.0
+        for (a, b), d in zip(ends.tolist(), dist.tolist(), strict=True):
+            if a not in positions or b not in positions:
+                return 0.0
+            line = math.dist(positions[a], positions[b])
+            if line > d:
+                scale = min(scale, d / line)
+        return scale
+
+
+@runtime_checkable
+class PositionTable(Protocol):
+    """Node positions for :meth:`FrontierTree.shortest_sequence` that can also be read for
+    many nodes at once."""
+
+    def xy_of(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(xy, has)``: ``(n, 2)`` positions (metres) of the nodes ``ids`` (n,) and which of
+        them have one (bool (n,); rows of nodes without one are undefined)."""
+        ...
 
 
 def format_loop(sequence: list[int], current: int | None = None) -> str:

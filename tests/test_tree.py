@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from explore_slam.tree import FrontierTree, NodeState, PredictedEdge, format_loop
+from explore_slam.tree import FrontierTree, NodeState, PositionTable, PredictedEdge, format_loop
 
 
 def edge(x: float = 1.0, y: float = 0.0, d: float | None = None) -> PredictedEdge:
@@ -279,6 +279,65 @@ def test_shortest_sequence_skip_matches_dijkstra(seed: int) -> None:
                 assert sequence_length(t, seq, skip) == pytest.approx(
                     ref[s - 1, g - 1], rel=1e-12, abs=1e-12
                 )
+
+
+class TablePositions(dict[int, tuple[float, float]]):
+    """Positions that can also be read for many nodes at once (a ``PositionTable``)."""
+
+    def xy_of(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        has = np.array([int(k) in self for k in ids], dtype=bool)
+        xy = np.array([self.get(int(k), (np.nan, np.nan)) for k in ids], dtype=float)
+        return xy.reshape(-1, 2), has
+
+
+def test_position_table_is_recognised() -> None:
+    assert isinstance(TablePositions(), PositionTable)
+    assert not isinstance({}, PositionTable)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_shortest_sequence_position_table_as_mapping(seed: int) -> None:
+    """Read all at once or one by one, the positions give the same scale and sequences, and
+    each is the shortest, also with an edge skipped and a node without a position."""
+    rng = np.random.default_rng(300 + seed)
+    n = 30
+    t, pos = random_graph(rng, n, n_extra=12)
+    noisy = {k: (x + rng.normal(0, 0.7), y + rng.normal(0, 0.7)) for k, (x, y) in pos.items()}
+    missing = dict(noisy)
+    missing.pop(int(rng.integers(1, n + 1)))
+    for positions in (noisy, missing):
+        table = TablePositions(positions)
+        for skip in [None, *list(t.edges_plus())[::7]]:
+            assert t._heuristic_scale(table, skip) == pytest.approx(
+                t._heuristic_scale(positions, skip), rel=1e-12
+            )
+            ref = reference_distances(t, n, skip=skip)
+            for _ in range(10):
+                s, g = (int(v) for v in rng.integers(1, n + 1, size=2))
+                seq = t.shortest_sequence(s, g, table, skip=skip)
+                assert seq == t.shortest_sequence(s, g, positions, skip=skip)
+                if math.isinf(ref[s - 1, g - 1]):
+                    assert seq is None
+                else:
+                    assert seq is not None
+                    assert sequence_length(t, seq, skip) == pytest.approx(ref[s - 1, g - 1])
+
+
+def test_edge_plus_keeps_the_shortest_traversal_for_the_search() -> None:
+    """A pair driven twice keeps the shorter distance, in the search as in ``edges_plus``."""
+    t = FrontierTree()
+    t.add_root()
+    t.add_child(1, edge())
+    t.add_child(2, edge())
+    t.add_edge_plus(1, 2, 6.0)
+    t.add_edge_plus(2, 3, 1.0)
+    t.add_edge_plus(1, 3, 4.5)
+    assert t.shortest_sequence(1, 2, {}) == [1, 3, 2]  # 5.5 round, against 6.0 direct
+    t.add_edge_plus(2, 1, 2.0)  # driven again, shorter
+    assert t.edges_plus()[(1, 2)] == 2.0
+    assert t.shortest_sequence(1, 2, {}) == [1, 2]
+    t.add_edge_plus(1, 2, 9.0)  # a longer traversal changes nothing
+    assert t.edges_plus()[(1, 2)] == 2.0 and t.shortest_sequence(1, 2, {}) == [1, 2]
 
 
 def test_shortest_sequence_known_loop() -> None:

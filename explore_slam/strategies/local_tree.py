@@ -151,6 +151,8 @@ class LocalTreeStrategy(Strategy):
         self.current: int | None = None
         self.previous: int | None = None
         self.node_key: dict[int, int] = {}
+        self._key_by_node = np.full(64, -1, dtype=np.int64)
+        """:attr:`node_key` as an array indexed by node id (-1: not visited)."""
         self.key_node: list[int] = []
         self._odometry: list[gtsam.Pose2] = []
         self._pending: Decision | None = None
@@ -375,6 +377,11 @@ class LocalTreeStrategy(Strategy):
         self._placed = np.vstack([self._placed, [[est.x(), est.y(), est.theta()]]])
         self.tree.mark_visited(node, map_id)
         self.node_key[node] = key
+        if node >= len(self._key_by_node):
+            grown = np.full(max(2 * len(self._key_by_node), node + 1), -1, dtype=np.int64)
+            grown[: len(self._key_by_node)] = self._key_by_node
+            self._key_by_node = grown
+        self._key_by_node[node] = key
         if self.cfg.slam.matching and self.cfg.slam.register_legs and key > 0:
             self._register_leg(node, key, scan, info)
         matched: set[int] = {node}
@@ -1555,10 +1562,24 @@ def _near(a: gtsam.Pose2, b: gtsam.Pose2, xy_m: float, theta_rad: float) -> bool
 
 class _Positions(Mapping[int, tuple[float, float]]):
     """Visited nodes' positions (estimate frame), looked up when asked: A* over Edge+ visits
-    a few nodes near the loop, so no table of every node is built."""
+    a few nodes near the loop, so no table of every node is built. Its heuristic's scale
+    reads the ends of every Edge+ at once (:meth:`xy_of`, a
+    :class:`~explore_slam.tree.PositionTable`): one array of the graph's estimates."""
 
     def __init__(self, strategy: LocalTreeStrategy):
         self._s = strategy
+
+    def xy_of(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = self._s
+        ids = np.asarray(ids, dtype=np.int64)
+        keys = np.full(len(ids), -1, dtype=np.int64)
+        known = ids < len(s._key_by_node)
+        keys[known] = s._key_by_node[ids[known]]
+        has = keys >= 0
+        xy = np.zeros((len(ids), 2))
+        if has.any():
+            xy[has] = s.graph.pose_array()[keys[has], :2]
+        return xy, has
 
     def __getitem__(self, node: int) -> tuple[float, float]:
         if node not in self._s.node_key:
