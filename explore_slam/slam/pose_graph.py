@@ -48,6 +48,10 @@ ISAM2_CONVERGED_STEP = 1e-6
 #: cell: invisible in any rendering); maps built at the old pose are then brought up to it.
 MOVED_M = 1e-3
 MOVED_RAD = 1e-4
+#: ISAM2's linearisation point is read whole, not key by key, once more than one key in this
+#: many was relinearised since the last read (:meth:`PoseGraph.pose_array`): a whole read
+#: costs about as much as a sixteenth of the keys read one at a time.
+_READ_ALL_FRACTION = 16
 
 
 @dataclass(frozen=True)
@@ -578,9 +582,13 @@ class PoseGraph:
         if n != old:
             self._lin = np.vstack([self._lin, np.zeros((n - old, 3))])
         marked = list(self._marked)
-        for k in marked:
-            p = lin.atPose2(k)
-            self._lin[k] = (p.x(), p.y(), p.theta())
+        if len(marked) * _READ_ALL_FRACTION > n:
+            # After a loop that relinearised much of the graph: one read of every point
+            # (in C++, a small fraction of the cost of a key at a time in Python).
+            self._lin = np.asarray(gtsam.utilities.extractPose2(lin), dtype=float).reshape(-1, 3)
+        elif marked:
+            points = map(lin.atPose2, marked)
+            self._lin[marked] = [(p.x(), p.y(), p.theta()) for p in points]
         self._marked.clear()
         return self._lin, np.array(marked, dtype=np.int64)
 
