@@ -134,9 +134,10 @@ class PoseGraph:
         (:meth:`_current`), so an update costs what it changes, not the size of the graph."""
         self._fresh: dict[int, gtsam.Pose2] = {}  # keys read from ISAM2 while _stale
         self._lin = np.zeros((0, 3))
-        """ISAM2's linearisation point of keys ``0 .. len - 1``, rows ``[x, y, theta]``, as
-        of the last :meth:`_lin_rows`; an update moves it only at the keys it marks, which
-        :attr:`_marked` collects until then (:meth:`pose_array`)."""
+        """ISAM2's linearisation point of keys ``0 .. n - 1`` (the first rows), rows
+        ``[x, y, theta]``, as of the last :meth:`_lin_rows`; an update moves it only at the
+        keys it marks, which :attr:`_marked` collects until then (:meth:`pose_array`). This
+        and the two arrays below grow by doubling, not by a copy at every new key."""
         self._marked: set[int] = set()
         self._steps: np.ndarray | None = None
         """ISAM2's Gauss-Newton step of every key, rows as :attr:`_lin`'s, or None when an
@@ -145,10 +146,11 @@ class PoseGraph:
         """The keys ``0 .. n-1`` the steps are read by, extended as keys are added (a list
         made for each read would cost the size of the graph)."""
         self._est_rows = np.zeros((0, 3))
-        """The estimate of keys ``0 .. len - 1`` as of the last :meth:`pose_array`, and the
-        steps it was retracted by (:attr:`_est_steps`): a row is worked out again only where
-        its point or its step has changed since."""
+        """The estimate of keys ``0 .. _n_est - 1`` (the first rows) as of the last
+        :meth:`pose_array`, and the steps it was retracted by (:attr:`_est_steps`): a row is
+        worked out again only where its point or its step has changed since."""
         self._est_steps = np.zeros((0, 3))
+        self._n_est = 0
         self._new_factors = gtsam.NonlinearFactorGraph()  # since the last optimize()
         self._predicted: dict[int, tuple[int, gtsam.Pose2, np.ndarray]] = {}
         """Keys added since the last optimize() by odometry alone: ``j -> (i, measured,
@@ -379,18 +381,12 @@ class PoseGraph:
             return arr.reshape(-1, 3)
         lin, relinearised = self._lin_rows()
         steps = self._step_rows()
-        old, n = len(self._est_rows), len(lin)
-        if n > old:
-            self._est_rows = np.vstack([self._est_rows, np.zeros((n - old, 3))])
-            self._est_steps = np.vstack([self._est_steps, np.zeros((n - old, 3))])
-        redo = (steps != self._est_steps).any(axis=1)
-        redo[old:] = True
-        redo[relinearised] = True
-        rows = np.flatnonzero(redo)
-        if rows.size:
-            self._est_rows[rows] = retract_rows(lin[rows], steps[rows])
-            self._est_steps[rows] = steps[rows]
-        est = self._est_rows.copy()
+        old, n = self._n_est, len(lin)
+        self._est_rows = _room_for(self._est_rows, n)
+        self._est_steps = _room_for(self._est_steps, n)
+        _retract_changed(lin, steps, self._est_rows, self._est_steps, old, relinearised)
+        self._n_est = n
+        est = self._est_rows[:n].copy()
         if self._new_values.size():  # added since the last optimize(): their first guesses
             extra = np.asarray(gtsam.utilities.extractPose2(self._new_values), dtype=float)
             est = np.vstack([est, extra.reshape(-1, 3)])
@@ -578,19 +574,18 @@ class PoseGraph:
         assert self._isam is not None
         lin = self._isam.getLinearizationPoint()
         n = int(lin.size())
-        old = len(self._lin)
-        if n != old:
-            self._lin = np.vstack([self._lin, np.zeros((n - old, 3))])
+        self._lin = _room_for(self._lin, n)
         marked = list(self._marked)
         if len(marked) * _READ_ALL_FRACTION > n:
             # After a loop that relinearised much of the graph: one read of every point
             # (in C++, a small fraction of the cost of a key at a time in Python).
-            self._lin = np.asarray(gtsam.utilities.extractPose2(lin), dtype=float).reshape(-1, 3)
+            whole = np.asarray(gtsam.utilities.extractPose2(lin), dtype=float)
+            self._lin[:n] = whole.reshape(-1, 3)
         elif marked:
             points = map(lin.atPose2, marked)
             self._lin[marked] = [(p.x(), p.y(), p.theta()) for p in points]
         self._marked.clear()
-        return self._lin, np.array(marked, dtype=np.int64)
+        return self._lin[:n], np.array(marked, dtype=np.int64)
 
     def _watched(self, keys: list[int]) -> list[gtsam.Pose2]:
         assert self._isam is not None
@@ -602,6 +597,63 @@ class PoseGraph:
         return self._marginals
 
 
+def _room_for(rows: np.ndarray, n: int) -> np.ndarray:
+    """``rows`` (k, 3), or a copy of it with room for at least ``n`` rows (twice as many
+    as it had, zeros beyond them): rows kept per key grow by doubling."""
+    if len(rows) >= n:
+        return rows
+    out = np.zeros((max(n, 2 * len(rows)), 3))
+    out[: len(rows)] = rows
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _retract_changed(
+    points: np.ndarray,
+    steps: np.ndarray,
+    est: np.ndarray,
+    est_steps: np.ndarray,
+    old: int,
+    relinearised: np.ndarray,
+) -> None:
+    """Rows ``0 .. len(points) - 1`` of ``est`` brought up to ``points`` (n, 3) moved by
+    ``steps`` (n, 3), as :func:`retract_rows` would make them, in place: worked out again
+    only where the row is new (``old`` and on), its point was relinearised (indices
+    ``relinearised``) or its step differs from the one it was made with (``est_steps``,
+    updated too); every other row is unchanged."""
+    n = points.shape[0]
+    redo = np.zeros(n, dtype=np.bool_)
+    redo[old:] = True
+    for k in relinearised:
+        redo[k] = True
+    for i in range(n):
+        if not redo[i]:
+            for j in range(3):
+                if steps[i, j] != est_steps[i, j]:
+                    redo[i] = True
+                    break
+        if redo[i]:
+            _retract_row(points, steps, i, est)
+            for j in range(3):
+                est_steps[i, j] = steps[i, j]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _retract_row(points: np.ndarray, steps: np.ndarray, i: int, out: np.ndarray) -> None:
+    """Row ``i`` of :func:`retract_rows`, into row ``i`` of ``out``."""
+    vx, vy, w = steps[i, 0], steps[i, 1], steps[i, 2]
+    sw, cw = math.sin(w), math.cos(w)
+    if abs(w) < 1e-10:
+        ex, ey = vx, vy
+    else:
+        ex = (sw * vx - (1.0 - cw) * vy) / w
+        ey = ((1.0 - cw) * vx + sw * vy) / w
+    c, s = math.cos(points[i, 2]), math.sin(points[i, 2])
+    out[i, 0] = points[i, 0] + c * ex - s * ey
+    out[i, 1] = points[i, 1] + s * ex + c * ey
+    out[i, 2] = math.atan2(s * cw + c * sw, c * cw - s * sw)
+
+
 @numba.njit(cache=True, nogil=True)
 def retract_rows(points: np.ndarray, steps: np.ndarray) -> np.ndarray:
     """``Pose2.retract`` row by row: each pose of ``points`` (n, 3: x, y, theta) moved by its
@@ -611,17 +663,7 @@ def retract_rows(points: np.ndarray, steps: np.ndarray) -> np.ndarray:
     update changes (:meth:`PoseGraph.pose_array`)."""
     out = np.empty_like(points)
     for i in range(points.shape[0]):
-        vx, vy, w = steps[i, 0], steps[i, 1], steps[i, 2]
-        sw, cw = math.sin(w), math.cos(w)
-        if abs(w) < 1e-10:
-            ex, ey = vx, vy
-        else:
-            ex = (sw * vx - (1.0 - cw) * vy) / w
-            ey = ((1.0 - cw) * vx + sw * vy) / w
-        c, s = math.cos(points[i, 2]), math.sin(points[i, 2])
-        out[i, 0] = points[i, 0] + c * ex - s * ey
-        out[i, 1] = points[i, 1] + s * ex + c * ey
-        out[i, 2] = math.atan2(s * cw + c * sw, c * cw - s * sw)
+        _retract_row(points, steps, i, out)
     return out
 
 
