@@ -66,16 +66,16 @@ class FrontierTree:
 
     def __init__(self) -> None:
         self.nodes: dict[int, Node] = {}
-        self._plus: dict[tuple[int, int], float] = {}
-        self._adj: dict[int, dict[int, float]] = {}
-        """Edge+ by node: each neighbour with the edge's distance, in the order the edges were
-        first recorded (as :attr:`_plus` lists them), kept as edges are recorded, so a search
-        does not rebuild it from every edge."""
-        # Edge+ as arrays (rows in the order of :attr:`_plus`): both ends and the distance,
-        # for the heuristic's scale (:meth:`_heuristic_scale`) without a loop over the edges.
+        # Edge+: each pair ``(min, max)`` of nodes driven between, in the order first
+        # recorded, with its row in the arrays of both ends and of the shortest distance
+        # driven, so the heuristic's scale (:meth:`_heuristic_scale`) needs no loop over them.
+        self._row: dict[tuple[int, int], int] = {}
         self._ends = np.zeros((0, 2), dtype=np.int64)
         self._dist = np.zeros(0)
-        self._row: dict[tuple[int, int], int] = {}
+        self._adj: dict[int, dict[int, float]] = {}
+        """Edge+ by node: each neighbour with the edge's distance, in the order the edges were
+        first recorded, kept as edges are recorded, so a search does not rebuild it from every
+        edge."""
         self._next_id = 1
 
     # ------------------------------------------------------------- building
@@ -122,18 +122,17 @@ class FrontierTree:
     def add_edge_plus(self, i: int, j: int, distance_m: float) -> None:
         """Record an actual traversal between nodes i and j (Edge+ adjacency, symmetric)."""
         key = (min(i, j), max(i, j))
-        old = self._plus.get(key)
-        d = distance_m if old is None else min(old, distance_m)
-        self._plus[key] = d
-        self._adj.setdefault(key[0], {})[key[1]] = d
-        self._adj.setdefault(key[1], {})[key[0]] = d
         row = self._row.get(key)
         if row is None:
+            d = distance_m
             self._row[key] = len(self._dist)
             self._ends = np.vstack([self._ends, key])
             self._dist = np.append(self._dist, d)
         else:
+            d = min(float(self._dist[row]), distance_m)
             self._dist[row] = d
+        self._adj.setdefault(key[0], {})[key[1]] = d
+        self._adj.setdefault(key[1], {})[key[0]] = d
 
     # -------------------------------------------------------------- queries
     def __len__(self) -> int:
@@ -160,16 +159,16 @@ class FrontierTree:
         return sum(1 for n in self.nodes.values() if n.state is state)
 
     def edges_plus(self) -> dict[tuple[int, int], float]:
-        return dict(self._plus)
+        return dict(zip(self._row, self._dist.tolist(), strict=True))
 
     def edge_plus(
         self, i: int, j: int, between: Callable[[int, int], gtsam.Pose2]
     ) -> tuple[gtsam.Pose2, float]:
         """Edge+ of Table 1 between two visited nodes: (relative pose from the graph, distance)."""
         key = (min(i, j), max(i, j))
-        if key not in self._plus:
+        if key not in self._row:
             raise KeyError(f"no actual edge between {i} and {j}")
-        return between(i, j), self._plus[key]
+        return between(i, j), float(self._dist[self._row[key]])
 
     def ancestors(self, node_id: int) -> list[int]:
         out = []
@@ -216,7 +215,7 @@ class FrontierTree:
         if isinstance(positions, PositionTable):
             # Every node's position read at once, for the scale and the heuristic alike.
             xy, has = positions.xy_of(np.arange(self._next_id))
-            scale = self._heuristic_scale(positions, skipped, (xy, has))
+            scale = self._heuristic_scale(positions, skipped, table=(xy, has))
             line = np.hypot(xy[:, 0] - xy[goal, 0], xy[:, 1] - xy[goal, 1])
             h = np.where(has & has[goal], scale * line, 0.0).tolist().__getitem__
         else:
@@ -263,19 +262,16 @@ class FrontierTree:
         as long as the line between its ends' positions, and estimated positions can break
         that (drift, a corrected graph), so the heuristic is scaled down until it holds on
         every edge (0, i.e. Dijkstra, if an edge end has no position). Keeps the result the
-        shortest. Every edge but ``skipped`` counts; with a :class:`PositionTable` the ends
-        are looked up all at once (or in ``table``: ``xy_of`` of every node id, read
-        already)."""
+        shortest. Every edge but ``skipped`` counts. Its ends are looked up in ``table``
+        (``xy_of`` of every node id, as a :class:`PositionTable` gives it) when given, else in
+        ``positions`` one by one."""
         if not len(self._dist):
             return 1.0
         keep = np.ones(len(self._dist), dtype=bool)
         if skipped is not None and skipped in self._row:
             keep[self._row[skipped]] = False
         ends, dist = self._ends[keep], self._dist[keep]
-        if table is not None or isinstance(positions, PositionTable):
-            if table is None:
-                assert isinstance(positions, PositionTable)
-                table = positions.xy_of(np.arange(self._next_id))
+        if table is not None:
             xy, has = table
             xy_a, has_a, xy_b, has_b = (
                 xy[ends[:, 0]],

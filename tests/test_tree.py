@@ -308,7 +308,8 @@ def test_shortest_sequence_position_table_as_mapping(seed: int) -> None:
     for positions in (noisy, missing):
         table = TablePositions(positions)
         for skip in [None, *list(t.edges_plus())[::7]]:
-            assert t._heuristic_scale(table, skip) == pytest.approx(
+            every = table.xy_of(np.arange(len(t) + 1))
+            assert t._heuristic_scale(table, skip, table=every) == pytest.approx(
                 t._heuristic_scale(positions, skip), rel=1e-12
             )
             ref = reference_distances(t, n, skip=skip)

@@ -151,8 +151,6 @@ class LocalTreeStrategy(Strategy):
         self.current: int | None = None
         self.previous: int | None = None
         self.node_key: dict[int, int] = {}
-        self._key_by_node = np.full(64, -1, dtype=np.int64)
-        """:attr:`node_key` as an array indexed by node id (-1: not visited)."""
         self.key_node: list[int] = []
         self._odometry: list[gtsam.Pose2] = []
         self._pending: Decision | None = None
@@ -377,11 +375,6 @@ class LocalTreeStrategy(Strategy):
         self._placed = np.vstack([self._placed, [[est.x(), est.y(), est.theta()]]])
         self.tree.mark_visited(node, map_id)
         self.node_key[node] = key
-        if node >= len(self._key_by_node):
-            grown = np.full(max(2 * len(self._key_by_node), node + 1), -1, dtype=np.int64)
-            grown[: len(self._key_by_node)] = self._key_by_node
-            self._key_by_node = grown
-        self._key_by_node[node] = key
         if self.cfg.slam.matching and self.cfg.slam.register_legs and key > 0:
             self._register_leg(node, key, scan, info)
         matched: set[int] = {node}
@@ -1570,16 +1563,16 @@ class _Positions(Mapping[int, tuple[float, float]]):
         self._s = strategy
 
     def xy_of(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # The visited nodes and their keys are the map DB's placed rows (:meth:`_visit_new`).
         s = self._s
         ids = np.asarray(ids, dtype=np.int64)
-        keys = np.full(len(ids), -1, dtype=np.int64)
-        known = ids < len(s._key_by_node)
-        keys[known] = s._key_by_node[ids[known]]
-        has = keys >= 0
-        xy = np.zeros((len(ids), 2))
-        if has.any():
-            xy[has] = s.graph.pose_array()[keys[has], :2]
-        return xy, has
+        nodes = np.asarray(s._placed_nodes, dtype=np.int64)
+        size = int(max(ids.max(initial=-1), nodes.max(initial=-1))) + 1
+        xy, has = np.zeros((size, 2)), np.zeros(size, dtype=bool)
+        if len(nodes):
+            xy[nodes] = s.graph.pose_array()[s._placed_keys, :2]
+            has[nodes] = True
+        return xy[ids], has[ids]
 
     def __getitem__(self, node: int) -> tuple[float, float]:
         if node not in self._s.node_key:
