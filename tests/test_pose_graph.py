@@ -389,17 +389,10 @@ def test_pose_array_follows_isam2_through_relinearisations() -> None:
     assert reads > 100
 
 
-@pytest.mark.parametrize("whole", [False, True])
-def test_linearisation_rows_are_isam2s_read_key_by_key_or_whole(
-    whole: bool, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """The rows kept of ISAM2's linearisation point are ISAM2's own, bit for bit, whether
-    the relinearised keys are read one by one or the whole point is read at once (each way
-    forced here; :data:`_READ_ALL_FRACTION` picks between them), and the estimates made
-    from them are the same either way."""
-    import explore_slam.slam.pose_graph as pg
-
-    monkeypatch.setattr(pg, "_READ_ALL_FRACTION", 10**9 if whole else 0)
+def _reads_of_drifting_graph(check_lin: bool) -> list[np.ndarray]:
+    """:meth:`PoseGraph.pose_array` at random reads of a drifting graph with loops (seeded:
+    the same reads every time); with ``check_lin`` each read also checks that the kept rows
+    of the linearisation point are ISAM2's own, bit for bit."""
     rng = np.random.default_rng(5)
     g = PoseGraph(_cfg())
     g.add_prior(0, gtsam.Pose2())
@@ -412,26 +405,30 @@ def test_linearisation_rows_are_isam2s_read_key_by_key_or_whole(
         g.optimize()
         if rng.random() < 0.3:
             assert g._isam is not None
-            lin = np.asarray(gtsam.utilities.extractPose2(g._isam.getLinearizationPoint()))
             rows, _ = g._lin_rows()
-            assert np.array_equal(rows, lin.reshape(-1, 3))
+            if check_lin:
+                lin = gtsam.utilities.extractPose2(g._isam.getLinearizationPoint())
+                assert np.array_equal(rows, np.asarray(lin).reshape(-1, 3))
             reads.append(g.pose_array())
+    return reads
+
+
+@pytest.mark.parametrize("whole", [False, True])
+def test_linearisation_rows_are_isam2s_read_key_by_key_or_whole(
+    whole: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The rows kept of ISAM2's linearisation point are ISAM2's own, bit for bit, whether
+    the relinearised keys are read one by one or the whole point is read at once (each way
+    forced here; :data:`_READ_ALL_FRACTION` picks between them), and the estimates made
+    from them are the same either way."""
+    import explore_slam.slam.pose_graph as pg
+
+    monkeypatch.setattr(pg, "_READ_ALL_FRACTION", 10**9 if whole else 0)
+    reads = _reads_of_drifting_graph(check_lin=True)
     assert len(reads) > 50
     # The same graph read the other way gives the same estimates, to the last bit.
     monkeypatch.setattr(pg, "_READ_ALL_FRACTION", 0 if whole else 10**9)
-    rng = np.random.default_rng(5)
-    h = PoseGraph(_cfg())
-    h.add_prior(0, gtsam.Pose2())
-    h.optimize()
-    again = []
-    for k, leg, loops in _drifting_graph_steps(rng, 300):
-        h.add_odometry(k - 1, k, leg, 0.5)
-        for i, m in loops:
-            h.add_loop(i, k, m, None)
-        h.optimize()
-        if rng.random() < 0.3:
-            h._lin_rows()
-            again.append(h.pose_array())
+    again = _reads_of_drifting_graph(check_lin=False)
     assert len(again) == len(reads)
     assert all(np.array_equal(a, b) for a, b in zip(reads, again, strict=True))
 
