@@ -171,12 +171,23 @@ class FrontierTree:
         return between(i, j), float(self._dist[self._row[key]])
 
     def ancestors(self, node_id: int) -> list[int]:
-        out = []
-        p = self.nodes[node_id].parent
+        """The ancestors of ``node_id``, its parent first, the root last."""
+        return list(self.walk_up(node_id))
+
+    def walk_up(self, node_id: int) -> Iterator[int]:
+        """:meth:`ancestors` one at a time, for a caller that may stop early (a DFS tree can
+        be a chain as deep as the tree is large)."""
+        nodes = self.nodes
+        p = nodes[node_id].parent
         while p is not None:
-            out.append(p)
-            p = self.nodes[p].parent
-        return out
+            yield p
+            p = nodes[p].parent
+
+    def has_unvisited_child(self, node_id: int) -> bool:
+        """Whether ``node_id`` has a child still to visit (:meth:`unvisited_children` is
+        not empty)."""
+        nodes = self.nodes
+        return any(nodes[c].state is NodeState.UNVISITED for c in nodes[node_id].children)
 
     def check_tree(self) -> None:
         """Raise AssertionError unless parent/children links form one tree rooted at node 1."""

@@ -481,21 +481,28 @@ class LocalTreeStrategy(Strategy):
         ``_OVERLAP_M``. Local: only nearby maps are looked at.
         """
         to_grid = self._grid_frame(node).inverse()
-        placed = []
+        nodes = self.tree.nodes
+        fronts: list[np.ndarray] = []
+        owners: list[int] = []
         for k in self._nearby_members(node, maps):
-            fronts = [
+            mine = [
                 child.frontier_xy
-                for child in map(self.tree.nodes.__getitem__, self.tree.nodes[k].children)
+                for child in map(nodes.__getitem__, nodes[k].children)
                 if child.frontier_xy is not None
                 and child.state is not NodeState.VISITED
                 and not (child.state is NodeState.RETIRED and child.retired_reason in _UNREACHABLE)
             ]
-            if fronts:  # one transform per member, for all its children's frontiers
-                t = to_grid.compose(self.node_estimate(k))
-                placed.append(transform_xy(t, np.concatenate(fronts)))
+            if mine:
+                fronts.append(np.concatenate(mine))
+                owners.append(k)
         rc = np.zeros((0, 2), dtype=np.int64)
-        if placed:
-            rc = frame.xy_to_cell(np.concatenate(placed))
+        if fronts:
+            # Each member's frontiers in the grid frame, all members in one product: the
+            # member's placement (grid <- member) repeated over its points.
+            moves = np.array([to_grid.compose(self.node_estimate(k)).matrix() for k in owners])
+            moves = np.repeat(moves, [len(f) for f in fronts], axis=0)
+            xy = np.einsum("nij,nj->ni", moves[:, :2, :2], np.concatenate(fronts))
+            rc = frame.xy_to_cell(xy + moves[:, :2, 2])
             rc = rc[frame.contains(rc)]
         r = max(1, math.ceil(_OVERLAP_M / frame.resolution - 1e-9))
         return _grown(frame.shape, rc, r)
@@ -1325,8 +1332,10 @@ class LocalTreeStrategy(Strategy):
         found within reach, the robot drives to the farthest ancestor up to there that it
         reaches. None when neither is found (the caller goes up to the parent).
         """
-        chain = self.tree.ancestors(node)
-        for depth, a in enumerate(chain):
+        chain: list[int] = []  # the ancestors walked so far, nearest first
+        for a in self.tree.walk_up(node):
+            chain.append(a)
+            depth = len(chain) - 1
             info.n_retired += self._revalidate(a)
             children = self.tree.unvisited_children(a)
             if not children:
@@ -1391,7 +1400,7 @@ class LocalTreeStrategy(Strategy):
 
     def _pending_above(self, node: int) -> bool:
         """Whether an ancestor of ``node`` still has an unvisited child (the DFS goes up)."""
-        return any(self.tree.unvisited_children(a) for a in self.tree.ancestors(node))
+        return any(map(self.tree.has_unvisited_child, self.tree.walk_up(node)))
 
     def _nearest_unvisited(self, here: gtsam.Pose2) -> int | None:
         """The unvisited node whose target lies nearest to the robot (then the lowest id)."""
