@@ -12,7 +12,7 @@ import gtsam
 import numpy as np
 
 from explore_slam.config import GridConfig
-from explore_slam.grid import FREE, OCCUPIED, OccupancyGrid
+from explore_slam.grid import FREE, OCCUPIED, OccupancyGrid, scan_box
 from explore_slam.sim.lidar import Scan
 from explore_slam.world import World
 
@@ -28,23 +28,38 @@ class SeenMap:
 
     A cell is seen once a beam passed through it or ended on it (hits marked the way the
     maps mark them, ``hit_extension_m`` past the range), however the evidence adds up.
+
+    The count of seen reachable cells is kept as scans come: a scan changes only the cells
+    of its box (:func:`~explore_slam.grid.scan_box`), so those are counted before and after
+    it. :meth:`coverage` is then a division, and a step's metrics cost its scans, not a pass
+    over the whole world (which on a large world also pushed the explorer's data out of the
+    processor's caches between its decisions).
     """
 
     def __init__(self, world: World, reachable: np.ndarray):
         self.grid = OccupancyGrid.empty(world.frame, _SEEN)
-        self.reachable = reachable
-        self.n_reachable = int(reachable.sum())
+        self.reachable = np.asarray(reachable, dtype=bool)
+        self.n_reachable = int(self.reachable.sum())
+        self.n_seen = 0
+        """Reachable cells seen so far (known in :attr:`grid`)."""
 
     def add(self, true_pose: gtsam.Pose2, scan: Scan) -> None:
-        self.grid.integrate_scan(
-            true_pose, scan.angles, scan.ranges, scan.hits, _SEEN.hit_extension_m
-        )
+        ranges = np.ascontiguousarray(scan.ranges, dtype=np.float64)
+        box = scan_box(self.grid.frame, true_pose, ranges, _SEEN.hit_extension_m)
+        before = self._seen_in(box)
+        self.grid.integrate_scan(true_pose, scan.angles, ranges, scan.hits, _SEEN.hit_extension_m)
+        self.n_seen += self._seen_in(box) - before
+
+    def _seen_in(self, box: tuple[int, int, int, int]) -> int:
+        r0, r1, c0, c1 = box
+        known = np.abs(self.grid.logodds[r0:r1, c0:c1]) > _SEEN.known_threshold
+        return int(np.count_nonzero(known & self.reachable[r0:r1, c0:c1]))
 
     def coverage(self) -> float:
         """Known fraction of the free cells reachable from the start (0..1)."""
         if self.n_reachable == 0:
             return 0.0
-        return float((self.grid.known_mask() & self.reachable).sum()) / self.n_reachable
+        return self.n_seen / self.n_reachable
 
 
 def map_accuracies(estimated: np.ndarray, occupied_truth: np.ndarray) -> dict[str, float]:

@@ -126,3 +126,53 @@ def test_a_real_run_reports_all_three(tmp_path: Path) -> None:
     # Overall lies between its two parts (a weighted mean of them).
     lo, hi = sorted((doc["map_accuracy_occupied"], doc["map_accuracy_free"]))
     assert lo - 1e-12 <= doc["map_accuracy"] <= hi + 1e-12
+
+
+def test_seen_map_keeps_the_whole_grid_count_scan_by_scan() -> None:
+    """Coverage kept scan by scan is the count of the whole grid after every scan: scans
+    from random poses of a procedural world, from its corner too (a box cut by the border),
+    and a scan that makes a known cell unknown again (one hit, then as many passes: log-odds
+    back to 0), which is counted out."""
+    import gtsam
+
+    from explore_slam.config import SensorConfig
+    from explore_slam.metrics import SeenMap
+    from explore_slam.sim.lidar import Lidar
+    from explore_slam.worldgen import random_world
+
+    world = random_world(3)
+    rng = np.random.default_rng(0)
+    start = world.start_pose(1)
+    reachable = world.reachable_free((start[0], start[1]), 0.2)
+    n_reachable = int(reachable.sum())
+    seen = SeenMap(world, reachable)
+    lidar = Lidar(SensorConfig())
+
+    def whole() -> int:
+        return int(np.count_nonzero(seen.grid.known_mask() & reachable))
+
+    x0, y0, x1, y1 = world.frame.extent
+    poses = [gtsam.Pose2(*start)] + [
+        gtsam.Pose2(rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(-np.pi, np.pi))
+        for _ in range(40)
+    ]
+    poses.append(gtsam.Pose2(x0 + 0.1, y0 + 0.1, 0.3))  # at the corner of the world
+    for pose in poses:
+        seen.add(pose, lidar.scan(world, pose, rng))
+        assert seen.n_seen == whole()
+        assert seen.coverage() == whole() / n_reachable
+    assert 0.0 < seen.coverage() < 1.0
+
+    # A reachable cell the next scan passes through, staged as hit once and passed through
+    # (1000 - 1) times since: +1, known. The pass takes it to 0, unknown.
+    pose = gtsam.Pose2(*start)
+    scan = lidar.scan(world, pose, rng)
+    trial = seen.grid.copy()
+    trial.integrate_scan(pose, scan.angles, scan.ranges, scan.hits, 0.05)
+    passed = (trial.logodds - seen.grid.logodds == -1.0) & reachable
+    r, c = map(int, np.argwhere(passed)[0])
+    seen.grid.logodds[r, c] = 1.0
+    seen.n_seen = whole()
+    seen.add(pose, scan)
+    assert seen.grid.logodds[r, c] == 0.0 and not seen.grid.known_mask()[r, c]
+    assert seen.n_seen == whole()
