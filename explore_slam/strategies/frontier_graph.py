@@ -241,7 +241,7 @@ class FrontierGraphStrategy(LocalTreeStrategy):
         """Whether ``node``'s children may be visited: its own family is done (the root's
         children always may)."""
         parent = self.tree.nodes[node].parent
-        return parent is None or not self.tree.unvisited_children(parent)
+        return parent is None or not self.tree.has_unvisited_child(parent)
 
     def _next_family(
         self,
@@ -263,7 +263,7 @@ class FrontierGraphStrategy(LocalTreeStrategy):
         levels = self.cfg.bfs.order == "levels"
         if levels and self.family is not None and self.eligible(self.family):
             info.n_retired += self._revalidate(self.family)
-            if self.tree.unvisited_children(self.family):
+            if self.tree.has_unvisited_child(self.family):
                 return self.family, {}, {}
         self.family = None
         while True:
@@ -285,7 +285,7 @@ class FrontierGraphStrategy(LocalTreeStrategy):
                     checked.add(family)
                     info.n_retired += self._revalidate(family)
                 if cands[i].state is NodeState.UNVISITED or (
-                    levels and self.tree.unvisited_children(family)
+                    levels and self.tree.has_unvisited_child(family)
                 ):
                     left = {
                         n.id: c
