@@ -34,7 +34,7 @@ from explore_slam.strategies.local_tree import (
     _rest_of,
     _visible_fraction,
 )
-from explore_slam.tree import NodeState
+from explore_slam.tree import NodeState, PredictedEdge
 from explore_slam.world import World
 
 MIN_COVERAGE = 0.99
@@ -925,3 +925,29 @@ def test_grown_marks_equal_a_dilation_of_the_whole_grid(seed: int) -> None:
         full = np.zeros(shape, dtype=np.uint8)
         full[rc[:, 0], rc[:, 1]] = 1
         assert np.array_equal(_grown(shape, rc, r), cv2.dilate(full, kernel).view(bool))
+
+
+def test_the_unvisited_node_headed_for_elsewhere_is_kept_until_it_is_done() -> None:
+    """With nothing left on the way up, the robot heads for the nearest unvisited node
+    elsewhere in the tree and keeps to it as it goes, visited node by visited node: a robot
+    between two such nodes that chose again at every hop would turn back whenever the other
+    came nearer, and go to and fro without end. Only once the node is visited or retired is
+    the next one chosen."""
+    strat = LocalTreeStrategy(parse_config({"world": "tiny", "grid": {"resolution_m": 0.05}}))
+    root = strat.tree.add_root().id
+    strat.graph.add_prior(0, gtsam.Pose2())
+    strat.graph.optimize()
+    strat.node_key[root] = 0
+    strat.tree.mark_visited(root, 0)
+    east, west = (
+        strat.tree.add_child(root, PredictedEdge(gtsam.Pose2(x, 0.0, 0.0), abs(x))).id
+        for x in (5.0, -5.0)
+    )
+    assert strat._unvisited_elsewhere(gtsam.Pose2(4.0, 0.0, 0.0)) == east
+    # On its way there by a detour, the robot now stands nearer the other one: it goes on.
+    assert strat._unvisited_elsewhere(gtsam.Pose2(-4.0, 0.0, 0.0)) == east
+    assert strat._nearest_unvisited(gtsam.Pose2(-4.0, 0.0, 0.0)) == west
+    strat.tree.retire(east, "unreachable")
+    assert strat._unvisited_elsewhere(gtsam.Pose2(4.0, 0.0, 0.0)) == west
+    strat.tree.retire(west, "unreachable")
+    assert strat._unvisited_elsewhere(gtsam.Pose2(4.0, 0.0, 0.0)) is None

@@ -192,6 +192,9 @@ class LocalTreeStrategy(Strategy):
         """Each arrival after a leg that stopped short: its key and the returns its scan
         shows near the robot (robot frame), where the guard stopped the leg
         (:meth:`stop_marks`)."""
+        self._elsewhere: int | None = None
+        """The unvisited node elsewhere in the tree the robot is on its way to, visited node
+        by visited node (:meth:`_unvisited_elsewhere`)."""
 
     # ------------------------------------------------------------ interface
     @property
@@ -1109,7 +1112,7 @@ class LocalTreeStrategy(Strategy):
                     if not self._pending_above(node):
                         continue  # what was left above is known now: look elsewhere
                 return self._up(node, parent, window, start, grid_est, here, scan)
-            target = self._nearest_unvisited(here)
+            target = self._unvisited_elsewhere(here)
             if target is None:
                 onward = self._continue(info, here)
                 if onward is not None:
@@ -1401,6 +1404,16 @@ class LocalTreeStrategy(Strategy):
     def _pending_above(self, node: int) -> bool:
         """Whether an ancestor of ``node`` still has an unvisited child (the DFS goes up)."""
         return any(map(self.tree.has_unvisited_child, self.tree.walk_up(node)))
+
+    def _unvisited_elsewhere(self, here: gtsam.Pose2) -> int | None:
+        """The unvisited node the robot heads for when none is left on its way up: the one
+        chosen last while it is still unvisited, else the nearest (:meth:`_nearest_unvisited`).
+        Kept, so that a robot between two of them does not turn back at every hop because the
+        other has come nearer."""
+        kept = self._elsewhere
+        if kept is None or self.tree.nodes[kept].state is not NodeState.UNVISITED:
+            self._elsewhere = kept = self._nearest_unvisited(here)
+        return kept
 
     def _nearest_unvisited(self, here: gtsam.Pose2) -> int | None:
         """The unvisited node whose target lies nearest to the robot (then the lowest id)."""
