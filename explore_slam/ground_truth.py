@@ -1,5 +1,5 @@
 """The ground-truth :class:`World` and its files: ROS map_server YAML + PGM/PNG, with an
-optional ``starts`` key.
+optional ``starts`` key (a map without it has one start, :func:`default_start`).
 
 Only the simulator and the metrics read a :class:`World`; the explorer never does.
 The occupancy array is flipped on load so that row 0 is the lowest ``y`` (map_server's
@@ -232,7 +232,10 @@ def world_from_meta(meta: dict[str, Any], path: Path) -> World:
     occupied = np.flipud(occupied).copy()
     if not (~occupied).any():
         raise WorldError(f"world file {path}: the world has no free cell")
-    starts = _parse_starts(meta.get("starts"), path)
+    # A map without starts (any map_server map) gets the one a HouseExpo plan gets.
+    starts = _parse_starts(meta.get("starts"), path) or [
+        default_start(occupied, resolution, (float(origin[0]), float(origin[1])))
+    ]
     world = World(
         name=str(meta.get("name") or path.stem),
         occupied=occupied,
@@ -247,6 +250,29 @@ def world_from_meta(meta: dict[str, Any], path: Path) -> World:
         except WorldError as exc:
             raise WorldError(f"world file {path}: start {i}: {exc}") from None
     return world
+
+
+def default_start(
+    occupied: np.ndarray, resolution: float, origin: tuple[float, float]
+) -> tuple[float, float, float]:
+    """The centre of the free cell farthest from any wall (distance between cell centres) in
+    the largest 4-connected free region, heading 0; ties go to the first cell in the order a
+    map image reads (top row first, then left to right), as the HouseExpo development set was
+    made.
+    """
+    labels, n = ndimage.label(~occupied)
+    if n == 0:
+        raise WorldError("the world has no free cell")
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    region = labels == int(sizes.argmax())
+    dist = ndimage.distance_transform_edt(region) * region
+    top_down = np.flipud(dist)
+    r_img, c = np.unravel_index(int(np.argmax(top_down)), top_down.shape)
+    r = dist.shape[0] - 1 - int(r_img)
+    x = origin[0] + (int(c) + 0.5) * resolution
+    y = origin[1] + (r + 0.5) * resolution
+    return (round(x, 6), round(y, 6), 0.0)
 
 
 def _read_image(path: Path) -> np.ndarray | None:

@@ -26,10 +26,9 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from explore_slam.errors import WorldError
-from explore_slam.ground_truth import World
+from explore_slam.ground_truth import World, default_start
 
 #: Prefix of a HouseExpo world spec: ``houseexpo:FILE.json`` or ``houseexpo:FILE.json:res=0.05``.
 PREFIX = "houseexpo:"
@@ -183,25 +182,3 @@ def rasterise_contour(
     cv2.fillPoly(fine, [pts.reshape(-1, 1, 2)], 1)
     free = np.asarray(fine.reshape(rows, k, cols, k).all(axis=(1, 3)))
     return ~free, origin
-
-
-def default_start(
-    occupied: np.ndarray, resolution: float, origin: tuple[float, float]
-) -> tuple[float, float, float]:
-    """The centre of the free cell farthest from any wall (distance between cell centres) in
-    the largest 4-connected free region, heading 0; ties go to the first cell in the order a
-    map image reads (top row first, then left to right), as in the development set.
-    """
-    labels, n = ndimage.label(~occupied)
-    if n == 0:
-        raise WorldError("the world has no free cell")
-    sizes = np.bincount(labels.ravel())
-    sizes[0] = 0
-    region = labels == int(sizes.argmax())
-    dist = ndimage.distance_transform_edt(region) * region
-    top_down = np.flipud(dist)
-    r_img, c = np.unravel_index(int(np.argmax(top_down)), top_down.shape)
-    r = dist.shape[0] - 1 - int(r_img)
-    x = origin[0] + (int(c) + 0.5) * resolution
-    y = origin[1] + (r + 0.5) * resolution
-    return (round(x, 6), round(y, 6), 0.0)

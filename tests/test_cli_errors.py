@@ -25,7 +25,8 @@ import pytest
 import yaml
 
 from explore_slam.experiment import RUN_FILES
-from explore_slam.world import worlds_dir
+from explore_slam.ground_truth import default_start
+from explore_slam.world import load_world, worlds_dir
 
 CLI = (sys.executable, "-m", "explore_slam.cli")
 #: Seconds one CLI call may take before the test calls it a hang.
@@ -350,6 +351,20 @@ def test_case_ids_are_unique() -> None:
 def test_bad_input_exits_2_with_one_line(case: Case, outcomes: Any) -> None:
     out = outcomes[case.id].result()
     assert_one_error_line(out, case.expect, " ".join(case.args))
+
+
+def test_a_plain_map_server_map_runs_from_its_default_start(fixture_dir: Path) -> None:
+    """A map_server YAML without ``starts`` (``tiny``'s image) runs with ``--start 1``: its
+    one start, the free cell farthest from the walls, recorded in the run's result."""
+    _write_world(fixture_dir, "plain")
+    out = fixture_dir / "plain_run"
+    args = [*RUN, "--world", str(fixture_dir / "plain.yaml"), "--planner", "sf"]
+    done = call([*args, "--set", "explorer.max_steps=3", "--out", str(out)], fixture_dir)
+    assert done.code == 0, done.stderr
+    result = json.loads((out / "result.json").read_text())
+    assert result["world"].endswith("plain.yaml") and result["start"] == 1
+    world = load_world(fixture_dir / "plain.yaml")
+    assert world.starts == [default_start(world.occupied, world.resolution, world.origin)]
 
 
 def test_run_folder_lifecycle(fixture_dir: Path) -> None:

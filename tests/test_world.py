@@ -201,10 +201,19 @@ def test_starts_are_parsed_as_float_triples(tmp_path: Path) -> None:
         w.start_pose(0)
 
 
-def test_world_without_starts(tmp_path: Path) -> None:
+def test_a_map_without_starts_starts_farthest_from_the_walls(tmp_path: Path) -> None:
+    # A plain map_server map: one start, at the centre of the free cell farthest from any
+    # wall (the box's inner 3 x 3 free cells at 0.1 m: the middle one), heading 0.
     w = load_world(write_world(tmp_path, boxed(5, 5)))
-    assert w.starts == []
     assert w.name == "w" and w.source == tmp_path / "w.yaml"
+    assert w.starts == [(0.25, 0.25, 0.0)]
+    assert w.start_pose(1) == (0.25, 0.25, 0.0)
+    with pytest.raises(WorldError, match=r"start 2 is out of range.*1\.\.1"):
+        w.start_pose(2)
+
+
+def test_a_world_built_without_starts_says_so() -> None:
+    w = World("bare", np.zeros((4, 4), dtype=bool), 0.1, (0.0, 0.0))
     with pytest.raises(WorldError, match="has no starts"):
         w.start_pose(1)
 
@@ -581,7 +590,10 @@ def test_save_world_without_starts(tmp_path: Path) -> None:
     p = save_world(World("ns", occ, 0.2, (0.0, 0.0)), tmp_path / "ns.yaml")
     back = load_world(p)
     np.testing.assert_array_equal(back.occupied, occ)
-    assert back.starts == [] and "starts" not in yaml.safe_load(p.read_text())
+    # No starts are written; loaded, the map has the default one: of the 2 x 3 free cells,
+    # all one cell from a wall, the first in image order (top row, then left to right).
+    assert "starts" not in yaml.safe_load(p.read_text())
+    assert back.starts == [(0.3, 0.5, 0.0)]
     assert math.isclose(back.resolution, 0.2)
 
 
