@@ -9,7 +9,7 @@ the assembled map, with a plain definition that no strategy's pruning touches:
   between its beams border nothing), and with no occupied 8-neighbour (a gap in a wall's
   surface is no frontier, as in Sec. 3.1). Cells outside the grid are unknown.
 * **Frontier group**: an 8-connected set of frontier cells of at least
-  ``frontier.min_segment_cells`` cells.
+  ``frontier.min_segment_cells`` cells, or of cells spanning ``frontier.min_segment_m``.
 * **Reachable**: the robot's body can get onto the group: one of its cells lies within the
   robot's radius plus a cell of a place its centre can reach from where it stands. A frontier
   seen through a door the disc does not pass is not reachable.
@@ -280,7 +280,8 @@ def check_completion(
     tri = np.asarray(tristate)
     mask = frontier_mask(tri, frontier)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
-    keep = [j for j in range(1, n) if stats[j, cv2.CC_STAT_AREA] >= frontier.min_segment_cells]
+    fewest = frontier.min_cells(resolution)
+    keep = [j for j in range(1, n) if stats[j, cv2.CC_STAT_AREA] >= fewest]
     if not keep:
         return Completion([])
     rows, cols = np.nonzero(mask)

@@ -8,6 +8,7 @@ receives only its own section (``Lidar(config.sensor)``, ``PoseGraph(config.slam
 from __future__ import annotations
 
 import difflib
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -44,6 +45,12 @@ def check_planner(name: str) -> str:
 
 #: Odometry sigma per metre the pose graph uses under ``noise: off`` (its floors still apply).
 EXACT_ODOMETRY_SIGMA = 1e-4
+
+
+def cells_for(length_m: float, resolution: float) -> int:
+    """Cells of ``resolution`` metres that a length of ``length_m`` spans: at least one,
+    rounded up (a length of whole cells is that many, not one more by rounding)."""
+    return max(1, math.ceil(length_m / resolution - 1e-9))
 
 
 class _Section(BaseModel):
@@ -119,7 +126,13 @@ class FrontierConfig(_Section):
     max_segment_deg: float = Field(120.0, gt=0.0, le=360.0)
     """Segments wider than this are split into ceil(dtheta / max) parts (Fig. 4), degrees."""
     min_segment_cells: int = Field(3, ge=1)
-    """Segments with fewer frontier cells are dropped (and counted)."""
+    """Segments with fewer frontier cells are dropped (and counted), unless their cells span
+    ``min_segment_m``: specks of a cell or two are noise on a grid of any resolution."""
+    min_segment_m: float = Field(0.3, gt=0.0)
+    """A segment whose cells span this length is kept however few they are, metres
+    (:func:`cells_for`: 3 cells at 0.1 m, 2 at 0.2 m). A frontier cell has no wall among its
+    neighbours, so a passage ``k`` cells wide shows ``k - 2`` of them across it: on a coarse
+    grid, a door a robot passes would show fewer than ``min_segment_cells``."""
     cross_check: Literal["paper", "neighbours"] = "neighbours"
     """Maps merged for the cross-check of Fig. 3: ``paper`` = current, parent and previous;
     ``neighbours`` adds the maps of visited nodes within two sensor ranges (see local_tree.py)."""
@@ -127,6 +140,10 @@ class FrontierConfig(_Section):
     """Side in cells of the square morphological opening applied to the unknown mask before the
     free/unknown boundary test (not in the paper): unknown specks narrower than this, such as
     the gaps one scan leaves between beams at long range, border no frontier. 1 disables it."""
+
+    def min_cells(self, resolution: float) -> int:
+        """Fewest frontier cells of a kept segment on a grid of ``resolution`` metres."""
+        return min(self.min_segment_cells, cells_for(self.min_segment_m, resolution))
 
 
 class NavigationConfig(_Section):
@@ -331,9 +348,13 @@ class CostConfig(_Section):
     gain_scale: float = Field(1.0, ge=0.0)
     """Weight of a frontier's size, per frontier cell (explore_lite's ``gain_scale``)."""
     min_frontier_cells: int = Field(3, ge=1)
-    """Frontiers (8-connected groups of frontier cells) with fewer cells are not candidates
-    (explore_lite's ``min_frontier_size``, here in cells; the completion check's groups start
-    at ``frontier.min_segment_cells``)."""
+    """Frontiers (8-connected groups of frontier cells) with fewer cells are not candidates,
+    unless their cells span ``min_frontier_m`` (explore_lite's ``min_frontier_size``; the
+    completion check's groups start as ``frontier.min_segment_cells`` and ``_m`` say)."""
+    min_frontier_m: float = Field(0.3, gt=0.0)
+    """A frontier whose cells span this length is a candidate however few they are, metres
+    (:func:`cells_for`), so that a door on a coarse grid is one."""
+
     blacklist_radius_m: float = Field(0.5, ge=0.0)
     """A frontier whose representative cell lies within this of a blacklisted goal's frontier
     is not a candidate again, and one chosen within this of the last goal's frontier is the
@@ -344,6 +365,10 @@ class CostConfig(_Section):
     least this much nearer to it (path to the goal plus the goal's distance to the
     representative) than ever on that goal, metres, or the goal is blacklisted
     (explore_lite's no-progress rule); a leg stopped before driving this much is not judged."""
+
+    def min_cells(self, resolution: float) -> int:
+        """Fewest frontier cells of a candidate on a grid of ``resolution`` metres."""
+        return min(self.min_frontier_cells, cells_for(self.min_frontier_m, resolution))
 
 
 class RunConfig(_Section):

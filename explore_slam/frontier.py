@@ -21,7 +21,8 @@ Pure functions over grids; nothing here keeps state. The pipeline:
 5. **Split** (Fig. 4): a run wider than ``max_segment_deg`` becomes
    ``n = ceil(dtheta / max_segment_deg)`` segments of equal angular width.
 6. **Representative** (Eq. 3): the segment's cell nearest to the mean ``(row, col)`` of its cells.
-7. Segments with fewer than ``min_segment_cells`` cells are dropped and counted.
+7. Segments with fewer than ``min_segment_cells`` cells are dropped and counted, unless
+   their cells span ``min_segment_m`` (:meth:`FrontierConfig.min_cells`).
 
 Conventions. Grids are indexed ``[row, col] = [y, x]`` (row 0 is the lowest ``y``); metric
 positions are in the grid's own frame (:class:`~explore_slam.grid.GridFrame`). Everything
@@ -250,7 +251,7 @@ class FrontierResult:
     n_dropped_cross_check: int
     """Frontier cells of the current map that are not frontier cells of the merged map."""
     n_dropped_small_segments: int
-    """Segments dropped for having fewer than ``min_segment_cells`` cells."""
+    """Segments dropped for having too few cells (:meth:`FrontierConfig.min_cells`)."""
     n_dropped_small_cells: int
     """Frontier cells in those dropped segments."""
 
@@ -273,8 +274,8 @@ def segment_frontiers(
     in the same frame. The histogram has ``ceil(360 / bin_deg)`` equal bins starting at -pi
     (the bin width is shrunk to divide the circle evenly). Returns ``(segments, n_dropped,
     n_dropped_cells)``: the kept segments ordered by ``angle_min_rad``, the number of segments
-    dropped for having fewer than ``min_segment_cells`` cells, and their cells. Every True cell
-    of ``mask`` is in exactly one kept segment or one dropped segment.
+    dropped for having too few cells (:meth:`FrontierConfig.min_cells`), and their cells.
+    Every True cell of ``mask`` is in exactly one kept segment or one dropped segment.
     """
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != frame.shape:
@@ -316,11 +317,12 @@ def _segment_cells(
     bounds = np.cumsum(counts) - counts
 
     # Step 7: drop small segments (empty split parts are no segments at all).
-    small = (counts > 0) & (counts < config.min_segment_cells)
+    fewest = config.min_cells(res)
+    small = (counts > 0) & (counts < fewest)
     n_dropped = int(np.count_nonzero(small))
     n_dropped_cells = int(counts[small].sum())
     segments: list[Segment] = []
-    for sid in np.flatnonzero(counts >= config.min_segment_cells).tolist():
+    for sid in np.flatnonzero(counts >= fewest).tolist():
         idx = order_cells[bounds[sid] : bounds[sid] + counts[sid]]
         rep = int(rep_of[sid])
         i = int(seg_run[sid])

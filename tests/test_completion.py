@@ -16,7 +16,7 @@ from explore_slam.completion import (
     safe_masks,
     tight_margin_m,
 )
-from explore_slam.config import FrontierConfig, NavigationConfig, parse_config
+from explore_slam.config import FrontierConfig, NavigationConfig, cells_for, parse_config
 from explore_slam.grid import FREE, OCCUPIED, UNKNOWN, GridFrame
 from explore_slam.strategies.shortest_frontier import ShortestFrontierStrategy
 
@@ -149,6 +149,45 @@ def test_path_on_safest_keeps_off_unknown_where_it_can() -> None:
     assert tuple(way[0]) == (20, 10) and tuple(way[-1]) == (20, 34)
     assert length == pytest.approx(24.0)
     assert path_on_safest(tri, RES, (20, 10), (20, 50), RADIUS, NAV) is None  # unknown
+
+
+def _passage(res: float, width_m: float = 0.8) -> np.ndarray:
+    """At ``res`` metres a cell: a known room (2 m deep, 3 m wide) and a passage
+    ``width_m`` wide out of it, known for 1 m, then unknown wall to wall."""
+    rows, cols = round(3.0 / res) + 2, round(5.0 / res) + 2
+    tri = np.full((rows, cols), OCCUPIED, dtype=np.int8)
+    tri[1:-1, 1 : 1 + round(2.0 / res)] = FREE
+    lo = (rows - round(width_m / res)) // 2
+    passage = slice(lo, lo + round(width_m / res))
+    end = 1 + round(3.0 / res)
+    tri[passage, 1:end] = FREE
+    tri[1:-1, end:-1] = UNKNOWN
+    return tri
+
+
+@pytest.mark.parametrize("res", [0.05, 0.1, 0.2])
+def test_a_passage_leads_on_at_every_resolution(res: float) -> None:
+    # A frontier cell has no wall among its 8 neighbours: the 0.8 m passage's end has
+    # 0.8 / res - 2 of them (2 at 0.2 m). Fewer than frontier.min_segment_cells (3), they
+    # span its 0.3 m of frontier.min_segment_m there: a group, reachable. By the count alone
+    # the passage on a coarse map would be explored to its end and called complete.
+    tri = _passage(res)
+    robot = (tri.shape[0] // 2, round(1.0 / res))
+    comp = check_completion(tri, res, robot, RADIUS, NAV, FRONT)
+    (g,) = comp.reachable
+    assert len(g.cells) == round(0.8 / res) - 2
+    assert not comp.complete
+    if res == 0.2:
+        count_only = FrontierConfig(min_segment_m=0.6)  # 3 cells at 0.2 m
+        assert check_completion(tri, res, robot, RADIUS, NAV, count_only).complete
+
+
+def test_the_smallest_segment_is_a_count_or_a_length() -> None:
+    # 3 cells, or fewer where they span 0.3 m.
+    assert [FRONT.min_cells(r) for r in (0.025, 0.05, 0.1, 0.2, 0.5)] == [3, 3, 3, 2, 1]
+    assert FrontierConfig(min_segment_cells=5).min_cells(0.05) == 5
+    assert FrontierConfig(min_segment_cells=5).min_cells(0.1) == 3
+    assert cells_for(0.3, 0.1) == 3 and cells_for(0.31, 0.1) == 4 and cells_for(0.01, 1.0) == 1
 
 
 def _door_of_five() -> np.ndarray:

@@ -166,8 +166,10 @@ def test_without_gain_the_choice_is_the_nearest() -> None:
     assert choice.path_m == min(c.path_m for c in s.last_candidates)
 
 
-def test_small_frontiers_are_no_candidates() -> None:
-    s = _strategy(_room(), min_frontier_cells=6)
+@pytest.mark.parametrize("metres", [0.6, 6.0])
+def test_small_frontiers_are_no_candidates(metres: float) -> None:
+    # 6 cells at 0.1 m: the count decides, as long as 6 cells are no longer than the length.
+    s = _strategy(_room(), min_frontier_cells=6, min_frontier_m=metres)
     _, choice = _decide(s)
     assert [f.size_cells for f in s.last_frontiers] == [28]
     assert choice.size_cells == 28

@@ -457,6 +457,8 @@ configs = st.builds(
     bin_deg=st.sampled_from([5.0, 10.0, 30.0]),
     max_segment_deg=st.sampled_from([60.0, 120.0]),
     min_segment_cells=st.sampled_from([1, 3]),
+    # On these 1 m grids 3 m is 3 cells (the count decides), 1 m one cell (fewer suffice).
+    min_segment_m=st.sampled_from([1.0, 3.0]),
     unknown_opening_cells=st.sampled_from([1, 3]),
 )
 
@@ -514,7 +516,7 @@ def test_segments_partition_the_kept_frontier(
     max_w = math.radians(cfg.max_segment_deg) + 1e-9
     for s in res.segments:
         assert s.cells.dtype.kind == "i" and s.cells.shape[1] == 2
-        assert len(s.cells) >= cfg.min_segment_cells
+        assert len(s.cells) >= cfg.min_cells(grid.frame.resolution)
         flat = s.cells[:, 0] * g.shape[1] + s.cells[:, 1]
         assert (np.diff(flat) > 0).all()  # row-major order
         assert s.representative in {tuple(c) for c in s.cells.tolist()}

@@ -23,8 +23,9 @@ and the completion check when the own search finds nothing. One decision step:
    (:func:`~explore_slam.completion.frontier_mask`: a known-free cell with an unknown
    4-neighbour and no occupied 8-neighbour), on the global map.
 2. Frontiers (:func:`frontier_groups`): the 8-connected groups of frontier cells of at
-   least ``cost.min_frontier_cells`` cells; each group's size is its number of cells and its
-   representative the cell nearest its mean cell (as Eq. 3). explore_lite goes to a
+   least ``cost.min_frontier_cells`` cells (or of cells spanning ``cost.min_frontier_m``);
+   each group's size is its number of cells and its representative the cell nearest its
+   mean cell (as Eq. 3). explore_lite goes to a
    frontier's centroid; a member cell nearest to it is a place on the frontier itself.
 3. Candidates: the groups whose representative is not within ``cost.blacklist_radius_m`` of
    a blacklisted frontier's, with a goal on the planning mask. The path distance is the
@@ -242,11 +243,12 @@ class CostFrontierStrategy(ShortestFrontierStrategy):
     # -------------------------------------------------------------- decision
     def targets(self, info: Arrival) -> list[np.ndarray]:
         """The representatives of the frontiers (:func:`frontier_groups` of the plain frontier
-        cells, at least ``cost.min_frontier_cells``) not near a blacklisted one."""
+        cells, at least :meth:`~explore_slam.config.CostConfig.min_cells`) not near a
+        blacklisted one."""
         mask = frontier_mask(self.map.tristate(), self.cfg.frontier)
         self.last_frontier = mask
         info.n_frontier_cells = int(mask.sum())
-        groups = frontier_groups(mask, self.cfg.cost.min_frontier_cells)
+        groups = frontier_groups(mask, self.cfg.cost.min_cells(self.map.frame.resolution))
         info.n_segments = len(groups)
         kept = [g for g in groups if not self._near_blacklist(g.rep)]
         self.count_drop("near a blacklisted goal", len(groups) - len(kept))

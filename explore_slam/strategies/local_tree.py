@@ -1001,7 +1001,7 @@ class LocalTreeStrategy(Strategy):
     def _revalidate(self, node: int) -> int:
         """Retire unvisited children of ``node`` whose frontier is now known (after merges).
 
-        A child stays while at least ``frontier.min_segment_cells`` of its frontier cells lie
+        A child stays while at least ``frontier.min_cells`` of its frontier cells lie
         within two cells of a frontier cell of the merged maps in ``node``'s window
         (:meth:`_window`). Only the region around those cells is rendered and looked at (cut
         from the window when that is rendered already): the frontier there is the window's,
@@ -1020,11 +1020,12 @@ class LocalTreeStrategy(Strategy):
             rc = window.xy_to_cell(transform_xy(to_grid, child.frontier_xy))
             cells.append(rc[window.contains(rc)])
         near = self._frontier_near(frame_pose, robot_g, maps, np.vstack(cells))
+        fewest = self.cfg.frontier.min_cells(window.resolution)
         retired = 0
         for child, rc in zip(children, cells, strict=True):
             if not len(rc):
                 continue
-            if int(near[rc[:, 0], rc[:, 1]].sum()) < self.cfg.frontier.min_segment_cells:
+            if int(near[rc[:, 0], rc[:, 1]].sum()) < fewest:
                 self._retire(child.id, "frontier known after a merge")
                 retired += 1
         return retired
