@@ -288,7 +288,10 @@ class ExplorerConfig(_Section):
     (the robot has not moved since) is tried with that stretch's end moved sideways, in steps
     of a fifth of this, up to this on either side, metres (a map a cell off plans a door's
     crossing a few centimetres too near a jamb that the scan shows, and deciding again plans
-    it the same); 0 stops the leg at once."""
+    it the same), else cut back by fifths to no less than this (a door with a few
+    centimetres to spare, set out for at a slant), else, standing nearer a wall than the
+    guard keeps it, replaced by a step of this straight away from the wall; 0 stops the leg
+    at once."""
     rescan_radius_m: float = Field(0.5, ge=0.0)
     """The completion check never sends the robot to see a frontier from within this of a
     place it already scanned from or set out for, metres (it saw what it could there)."""

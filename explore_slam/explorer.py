@@ -308,8 +308,19 @@ def slide(
 ) -> gtsam.Pose2 | None:
     """The stretch ``u`` (robot frame of ``scan``) with its end moved sideways by the
     smallest offset, ``slide_m / SLIDE_STEPS`` at a time and left before right, that
-    :func:`blocked_by` passes (with ``reach_m`` and ``spread``); None when none up to
-    ``slide_m`` does (or ``u`` has no length)."""
+    :func:`blocked_by` passes (with ``reach_m`` and ``spread``); else ``u`` cut back to the
+    longest whole ``1 / SLIDE_STEPS`` of it, no shorter than ``slide_m``, that passes; else,
+    when the robot stands nearer a return than the guard keeps it (``reach_m`` and the
+    spread's widest allowance), a step of ``slide_m`` straight away from the returns that
+    near (:func:`step_away`) if that passes; None when none does (or ``u`` has no length).
+
+    The second is for a door with a few centimetres to spare, set out for at a slant from
+    off its axis: no end offset clears the near jamb from here, but the way there does, and
+    the scan taken there sees the door from nearer its axis (the leg goes on under the
+    guard, and a leg refused from there is decided again from there). The third is for a
+    robot that odometry's drift left against a wall and whose way on turns toward it: every
+    stretch that sets out that way brings it nearer the wall, and so does every decision
+    made from there again."""
     length = math.hypot(u.x(), u.y())
     if slide_m <= 0.0 or length < 1e-9:
         return None
@@ -320,7 +331,40 @@ def slide(
             end = (u.x() + off * nx, u.y() + off * ny)
             if not blocked_by(scan, end, reach_m, spread):
                 return gtsam.Pose2(end[0], end[1], u.theta())
+    for k in range(SLIDE_STEPS - 1, 0, -1):
+        f = k / SLIDE_STEPS
+        if f * length < slide_m - 1e-9:
+            break
+        end = (f * u.x(), f * u.y())
+        if not blocked_by(scan, end, reach_m, spread):
+            return gtsam.Pose2(end[0], end[1], u.theta())
+    keep = reach_m
+    if spread is not None:
+        keep += math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(spread, dtype=float))[-1]), 0.0))
+    away = step_away(scan, keep, slide_m)
+    if away is not None and not blocked_by(scan, (away.x(), away.y()), reach_m, spread):
+        return away
     return None
+
+
+def step_away(scan: Scan, within_m: float, length_m: float) -> gtsam.Pose2 | None:
+    """A straight stretch of ``length_m`` (robot frame of ``scan``, heading along it) away
+    from the returns within ``within_m`` of the robot: opposite the sum of their directions,
+    so out of a corner along its bisector. None when no return is that near, or when they
+    surround the robot (their directions mostly cancel: no way is away from all of them)."""
+    pts = scan.points()
+    if len(pts) == 0 or length_m <= 0.0:
+        return None
+    d = np.hypot(pts[:, 0], pts[:, 1])
+    near = (d < within_m) & (d > 1e-9)
+    if not near.any():
+        return None
+    pull = (pts[near] / d[near, None]).sum(axis=0)
+    norm = float(np.hypot(*pull))
+    if norm < 0.25 * int(near.sum()):  # mostly as much pull one way as the other
+        return None
+    ex, ey = -length_m * pull / norm
+    return gtsam.Pose2(float(ex), float(ey), math.atan2(ey, ex))
 
 
 def blocked_by(

@@ -1,6 +1,7 @@
 """The explorer's motion guard: a stretch the latest scan shows blocked is not driven, and a
 leg refused before it moved, where the leg before it was refused too, slides sideways to the
-nearest stretch the scan lets pass."""
+nearest stretch the scan lets pass, or is cut back to the longest part of it that passes, or,
+when the robot stands against a wall, steps straight away from it."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from explore_slam.config import ExplorerConfig, MotionConfig, SensorConfig
-from explore_slam.explorer import SLIDE_STEPS, Explorer, blocked_by, slide
+from explore_slam.explorer import SLIDE_STEPS, Explorer, blocked_by, slide, step_away
 from explore_slam.ground_truth import World
 from explore_slam.sim.lidar import Scan
 from explore_slam.sim.simulation import Simulation
@@ -63,6 +64,66 @@ def test_slide_gives_up_when_no_offset_within_reach_passes() -> None:
     head_on = gtsam.Pose2(0.05, 0.25, 1.4)  # into the wall: no sideways offset clears it
     assert slide(scan, head_on, REACH, 0.1) is None
     assert slide(scan, gtsam.Pose2(), REACH, 0.1) is None  # no stretch at all
+
+
+def _scan_of(points: list[tuple[float, float]], n: int = 3600) -> Scan:
+    """A scan whose beams return at ``points`` (robot frame, metres; the nearest per beam)
+    and reach nothing elsewhere."""
+    angles = np.linspace(-math.pi, math.pi, n, endpoint=False)
+    ranges, hits = np.full(n, 6.0), np.zeros(n, dtype=bool)
+    for x, y in points:
+        i = round((math.atan2(y, x) + math.pi) / (2 * math.pi) * n) % n
+        r = math.hypot(x, y)
+        if not hits[i] or r < ranges[i]:
+            ranges[i], hits[i] = r, True
+    return Scan(angles, ranges, hits, 6.0)
+
+
+def test_slide_cuts_the_stretch_back_when_no_offset_passes() -> None:
+    # A door 0.46 m wide in a wall 0.45 m ahead, its axis 0.21 m to the left: set out for at
+    # a slant through it, the stretch clips the near jamb, and so does every end offset up to
+    # 0.1 m. Its first fifth stays clear of the wall: the robot gets there, nearer the axis.
+    wall = [(x, -0.45) for x in np.arange(-2.0, -0.02, 0.01)]
+    wall += [(x, -0.45) for x in np.arange(0.44, 2.0, 0.01)]
+    wall += [(x, y) for x in (-0.02, 0.44) for y in np.arange(-0.45, -0.61, -0.01)]
+    scan = _scan_of(wall)
+    u = gtsam.Pose2(0.3, -1.0, -1.28)
+    assert blocked_by(scan, (u.x(), u.y()), REACH)
+    slid = slide(scan, u, REACH, 0.1)
+    assert slid is not None and slid.theta() == pytest.approx(u.theta())
+    assert (slid.x(), slid.y()) == pytest.approx((0.2 * u.x(), 0.2 * u.y()))
+    assert not blocked_by(scan, (slid.x(), slid.y()), REACH)
+    # No part of it shorter than slide_m is taken: here no cut passes.
+    assert slide(scan, u, REACH, 0.25) is None
+
+
+def test_slide_steps_away_from_a_wall_the_robot_stands_against() -> None:
+    # Drift left the robot 0.205 m from a wall on its left (its radius is 0.2 m) and its way
+    # on turns 30 degrees toward it: every stretch that way, slid or cut back, comes nearer
+    # the wall. A step of slide_m straight off the wall passes, heading along it.
+    scan = _wall_scan(0.205)
+    u = gtsam.Pose2(0.8, 0.46, 0.52)
+    assert blocked_by(scan, (u.x(), u.y()), REACH)
+    slid = slide(scan, u, REACH, 0.1)
+    assert slid is not None
+    assert (slid.x(), slid.y(), slid.theta()) == pytest.approx((0.0, -0.1, -math.pi / 2))
+    assert not blocked_by(scan, (slid.x(), slid.y()), REACH)
+    # Standing clear of the reach, the robot does not step back from a wall it heads into.
+    assert slide(_wall_scan(0.3), gtsam.Pose2(0.05, 0.25, 1.4), REACH, 0.1) is None
+
+
+def test_step_away_leaves_a_corner_along_its_bisector_and_not_a_narrow_gap() -> None:
+    corner = _scan_of(
+        [(0.205, y) for y in np.arange(-2.0, 0.205, 0.005)]
+        + [(x, 0.205) for x in np.arange(-2.0, 0.205, 0.005)]
+    )
+    away = step_away(corner, 0.25, 0.1)
+    assert away is not None
+    assert (away.x(), away.y()) == pytest.approx((-0.1 / math.sqrt(2),) * 2, abs=0.005)
+    assert away.theta() == pytest.approx(-3 * math.pi / 4, abs=0.05)
+    assert step_away(corner, 0.2, 0.1) is None  # no return that near
+    gap = _scan_of([(x, y) for x in np.arange(-2.0, 2.0, 0.005) for y in (-0.21, 0.21)])
+    assert step_away(gap, 0.25, 0.1) is None  # walls on both sides: no way is away
 
 
 def _door_world() -> World:
