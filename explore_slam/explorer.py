@@ -215,7 +215,9 @@ class Explorer:
 
         The leg is driven in stretches of at most ``trail_scan_m``, with a scan after each;
         before each stretch it is checked against the latest scan (``scan`` is the arrival's)
-        and the leg stops short where it is blocked (:func:`blocked_by`).
+        and the leg stops short where it is blocked (:func:`blocked_by`), but for a waypoint
+        before the last that lies within the robot's radius: the robot stands there already,
+        and a refused stretch to it is passed over for the next.
 
         Returns the odometry of the whole leg (relative pose), its length, whether the robot
         touched an obstacle (it then stops the leg), the trail (each scan along the leg with
@@ -250,6 +252,10 @@ class Explorer:
                 u = est.between(target)
                 spread = self._spread(u) if last is not None else None
                 if last is not None and blocked_by(last, (u.x(), u.y()), reach, spread):
+                    if k == 1 and i < len(pts) - 1 and length <= self.robot_radius_m:
+                        # A waypoint under the robot's disc is where it stands (a way's
+                        # foot beside it, say, after a step away from a wall): on to the next.
+                        break
                     slid = None
                     if self._refused and not passed:  # refused here again: slide
                         slid = slide(last, u, reach, self.config.slide_m, spread)

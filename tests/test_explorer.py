@@ -1,7 +1,8 @@
 """The explorer's motion guard: a stretch the latest scan shows blocked is not driven, and a
 leg refused before it moved, where the leg before it was refused too, slides sideways to the
 nearest stretch the scan lets pass, or is cut back to the longest part of it that passes, or,
-when the robot stands against a wall, steps straight away from it."""
+when the robot stands against a wall, steps straight away from it; a refused waypoint under
+the robot's disc is passed over for the next."""
 
 from __future__ import annotations
 
@@ -222,6 +223,29 @@ def test_each_scan_along_a_leg_is_handed_to_the_strategy_as_it_is_taken() -> Non
     seen.clear()
     _, _, _, trail, _, _ = explorer._drive(leg, sim.sense())
     assert trail == [] and seen == [] and explorer._odometry_s == 0.0
+
+
+def test_a_refused_waypoint_under_the_robot_is_passed_over_for_the_next() -> None:
+    # The way back begins at its foot beside the robot, 0.12 m toward the wall the robot
+    # stands 0.25 m from (a step away from it left it there): that stretch ends inside the
+    # guard's reach and is refused. The waypoint lies within the robot's radius, so the robot
+    # stands there already: it drives on to the next along the wall, without touching it.
+    # The last waypoint, the leg's goal, is never passed over.
+    start = gtsam.Pose2(0.5, 0.05 + 0.25, 0.0)
+    way = np.array([[0.0, 0.0], [0.0, -0.12], [1.0, 0.15]])
+    sim = _door_sim(start)
+    strategy = SimpleNamespace(wants_trail=False)
+    explorer = Explorer(strategy, sim, ExplorerConfig(slide_m=0.0))  # type: ignore[arg-type]
+    leg = Decision(DOWN, waypoints=way, departure=gtsam.Pose2(), target=1)
+    _, dist, contact, _, blocked, _ = explorer._drive(leg, sim.sense())
+    assert not blocked and not contact and sim.contacts == 0
+    assert dist == pytest.approx(math.hypot(1.0, 0.15))
+    assert sim.true_pose.x() == pytest.approx(1.5) and sim.true_pose.y() == pytest.approx(0.45)
+    sim = _door_sim(start)
+    explorer = Explorer(strategy, sim, ExplorerConfig(slide_m=0.0))  # type: ignore[arg-type]
+    goal = Decision(DOWN, waypoints=way[:2], departure=gtsam.Pose2(), target=1)
+    _, dist, _, _, blocked, _ = explorer._drive(goal, sim.sense())
+    assert blocked and dist == 0.0
 
 
 def _wall_ahead_world() -> World:
