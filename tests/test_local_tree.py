@@ -882,11 +882,54 @@ def test_a_trail_through_a_gap_the_robot_does_not_fit_is_not_planned_on(seen: st
     assert found is not None and found[1] == pytest.approx(2.5, abs=0.15)
 
 
+def _scans_of_a_room_open_and_walled() -> tuple[Scan, Scan]:
+    """Scans from the centre of a 10 m room at 0.1 m cells, open and with a wall across it
+    at x = 1.0-1.2 m."""
+    occ = np.zeros((100, 100), dtype=bool)
+    occ[[0, -1], :] = occ[:, [0, -1]] = True
+    walled = occ.copy()
+    walled[:, 60:62] = True
+    lidar = Lidar(parse_config({}).sensor)
+    open_scan = lidar.scan(World("open", occ, 0.1, (-5.0, -5.0)), gtsam.Pose2(), None)
+    wall_scan = lidar.scan(World("wall", walled, 0.1, (-5.0, -5.0)), gtsam.Pose2(), None)
+    return open_scan, wall_scan
+
+
+def test_a_wall_the_arrival_scan_sees_through_is_cleared_from_the_map() -> None:
+    # The map's scan, by its estimate, puts a wall across the whole room 1 m ahead of the
+    # robot, where the robot's scan now sees open floor (the map's estimate is off): on the
+    # map alone there is no way on; with the scan laid over it, the cells it sees through
+    # are free and the way straight on is planned.
+    open_scan, wall_scan = _scans_of_a_room_open_and_walled()
+    strategy = _OneScanMap(wall_scan)
+    here, goal = gtsam.Pose2(), (2.5, 0.0)
+    assert strategy.path_on_map(here, goal) is None
+    found = strategy.path_on_map(here, goal, open_scan)
+    assert found is not None and found[1] == pytest.approx(2.5, abs=0.15)
+
+
+def test_marks_the_arrival_scan_sees_through_do_not_close_the_way() -> None:
+    # Returns that stopped a leg elsewhere (marks) lie, by their stop's estimate, as a wall
+    # across the whole room 1 m ahead of the robot, where its scan now sees open floor: the
+    # stop's estimate was off. The scan is where the obstacles are around the robot, so the
+    # marks it sees through are dropped and the way straight on is planned; marks alone, or
+    # with a scan that sees the wall too, still close it.
+    open_scan, wall_scan = _scans_of_a_room_open_and_walled()
+    strategy = _OneScanMap(open_scan)
+    marks = wall_scan.points()
+    here, goal = gtsam.Pose2(), (2.5, 0.0)
+    assert strategy.path_on_map(here, goal, marks=marks) is None
+    assert strategy.path_on_map(here, goal, wall_scan, marks) is None
+    found = strategy.path_on_map(here, goal, open_scan, marks)
+    assert found is not None and found[1] == pytest.approx(2.5, abs=0.15)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_overlay_is_the_whole_window_rule(seed: int) -> None:
     """overlay (worked out over the box the scan touches) equals its rule applied to the
     whole window: occupied in the scan becomes certain, unknown cells take its evidence;
-    also for a scan from beyond the window's edge and one from far outside it."""
+    also for a scan from beyond the window's edge and one from far outside it. What it
+    returns is the box and where in it the scan alone sees free space."""
     rng = np.random.default_rng(seed)
     cfg = GridConfig()
     frame = GridFrame(0.05, (-4.0, -3.0), (150, 170))
@@ -903,8 +946,13 @@ def test_overlay_is_the_whole_window_rule(seed: int) -> None:
         expected[now.occupied_mask()] = cfg.l_max
         unknown = np.abs(expected) <= cfg.known_threshold
         expected[unknown] += now.logodds[unknown]
-        overlay(window, pose, scan, cfg)
+        (r0, r1, c0, c1), free = overlay(window, pose, scan, cfg)
         assert np.array_equal(window.logodds, expected)
+        # The box holds every cell the scan touched, and ``free`` is where it alone sees free.
+        outside = np.ones(frame.shape, dtype=bool)
+        outside[r0:r1, c0:c1] = False
+        assert not np.any(now.logodds[outside])
+        assert np.array_equal(free, now.logodds[r0:r1, c0:c1] < -cfg.known_threshold)
 
 
 @pytest.mark.parametrize("seed", range(6))

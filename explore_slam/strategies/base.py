@@ -98,12 +98,17 @@ def integrate(
     return grid.integrate_scan(pose, scan.angles, scan.ranges, scan.hits, config.hit_extension_m)
 
 
-def overlay(grid: OccupancyGrid, pose: gtsam.Pose2, scan: Scan, config: GridConfig) -> None:
+def overlay(
+    grid: OccupancyGrid, pose: gtsam.Pose2, scan: Scan, config: GridConfig
+) -> tuple[tuple[int, int, int, int], np.ndarray]:
     """Lay the scan the robot has just taken at ``pose`` over a map of earlier ones: what it
     shows occupied becomes certain, and the cells the map does not know take its evidence.
     Obstacles right around the robot are then where its sensor sees them now, even where the
     map's scans put them elsewhere or did not see them. Only the box the scan may touch is
-    looked at (:func:`~explore_slam.grid.scan_box`): elsewhere the scan adds nothing."""
+    looked at (:func:`~explore_slam.grid.scan_box`): elsewhere the scan adds nothing.
+
+    Returns that box ``(r0, r1, c0, c1)`` and where in it the scan alone sees free space
+    (bool ``(r1 - r0, c1 - c0)``: a beam passed and no return fell)."""
     now = OccupancyGrid.empty(grid.frame, config)
     r0, r1, c0, c1 = integrate(now, pose, scan, config)
     seen = now.logodds[r0:r1, c0:c1]
@@ -111,6 +116,20 @@ def overlay(grid: OccupancyGrid, pose: gtsam.Pose2, scan: Scan, config: GridConf
     part[seen > now.config.known_threshold] = config.l_max
     unknown = np.abs(part) <= grid.config.known_threshold
     part[unknown] += seen[unknown]
+    return (r0, r1, c0, c1), seen < -now.config.known_threshold
+
+
+def _seen_through(
+    cells: np.ndarray, box: tuple[int, int, int, int], free: np.ndarray
+) -> np.ndarray:
+    """Which of ``cells`` ``(k, 2)`` (row, col) lie where ``free``, over ``box`` (as
+    :func:`overlay` returns them), sees free space."""
+    r0, r1, c0, c1 = box
+    inside = (cells[:, 0] >= r0) & (cells[:, 0] < r1) & (cells[:, 1] >= c0) & (cells[:, 1] < c1)
+    out = np.zeros(len(cells), dtype=bool)
+    rc = cells[inside]
+    out[inside] = free[rc[:, 0] - r0, rc[:, 1] - c0]
+    return out
 
 
 def assemble(
@@ -371,23 +390,34 @@ class Strategy(ABC):
 
         The map holds the scans the strategy keeps (a node's first, say), so a path the
         robot's guard has just refused, for what it sees, would be planned again unchanged.
-        So ``scan``, the one taken at ``here``, is laid over the map (:func:`overlay`), and
-        ``marks`` ``(k, 2)`` (estimate frame) are returns that stopped earlier legs, made
-        occupied. Near both, the ``driven`` tier is cut back to where the robot's disc clears
-        them: a leg's cells follow its departure's estimate, and a return seen from here is
-        where the obstacle is, so a trail that passes within a radius of one is misplaced."""
+        So ``scan``, the one taken at ``here``, is laid over the map (:func:`overlay`), where
+        it sees free space the map's occupied cells are cleared, and ``marks`` ``(k, 2)``
+        (estimate frame) are returns that stopped earlier legs, made occupied, but for those
+        where ``scan`` sees free space. The scan is where the obstacles around the robot are
+        now, while the map's scans and each mark follow their own estimates, which may sit a
+        few decimetres off the robot's: a wall they misplace into a corridor, beside the one
+        the scan shows, would close it to the robot's disc. Near both, the
+        ``driven`` tier is cut back to where the robot's disc clears them: a leg's cells
+        follow its departure's estimate, and a return seen from here is where the obstacle
+        is, so a trail that passes within a radius of one is misplaced."""
         frame, frame_pose = self.check_frame()
         grid = self.final_map(frame, frame_pose)
         inv = frame_pose.inverse()
         seen = [np.zeros((0, 2), dtype=np.int64)]
+        view: tuple[tuple[int, int, int, int], np.ndarray] | None = None
         if scan is not None:
             local = inv.compose(here)
-            overlay(grid, local, scan, self.cfg.grid)
+            view = overlay(grid, local, scan, self.cfg.grid)
+            (r0, r1, c0, c1), free = view
+            part = grid.logodds[r0:r1, c0:c1]
+            part[free & (part > self.cfg.grid.known_threshold)] = self.cfg.grid.l_min
             seen.append(frame.xy_to_cell(transform_xy(local, scan.points())))
         if marks is not None and len(marks):
             at = frame.xy_to_cell(transform_xy(inv, np.asarray(marks, dtype=float)))
-            inside = at[frame.contains(at)]
-            grid.logodds[inside[:, 0], inside[:, 1]] = self.cfg.grid.l_max
+            at = at[frame.contains(at)]
+            if view is not None:
+                at = at[~_seen_through(at, *view)]
+            grid.logodds[at[:, 0], at[:, 1]] = self.cfg.grid.l_max
             seen.append(at)
         tri = grid.tristate()
         ends = np.array([[here.x(), here.y()], goal_xy], dtype=float)
