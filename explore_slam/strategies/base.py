@@ -119,19 +119,6 @@ def overlay(
     return (r0, r1, c0, c1), seen < -now.config.known_threshold
 
 
-def _seen_through(
-    cells: np.ndarray, box: tuple[int, int, int, int], free: np.ndarray
-) -> np.ndarray:
-    """Which of ``cells`` ``(k, 2)`` (row, col) lie where ``free``, over ``box`` (as
-    :func:`overlay` returns them), sees free space."""
-    r0, r1, c0, c1 = box
-    inside = (cells[:, 0] >= r0) & (cells[:, 0] < r1) & (cells[:, 1] >= c0) & (cells[:, 1] < c1)
-    out = np.zeros(len(cells), dtype=bool)
-    rc = cells[inside]
-    out[inside] = free[rc[:, 0] - r0, rc[:, 1] - c0]
-    return out
-
-
 def assemble(
     scans: dict[int, Scan],
     placed: list[tuple[int, gtsam.Pose2]],
@@ -404,19 +391,18 @@ class Strategy(ABC):
         grid = self.final_map(frame, frame_pose)
         inv = frame_pose.inverse()
         seen = [np.zeros((0, 2), dtype=np.int64)]
-        view: tuple[tuple[int, int, int, int], np.ndarray] | None = None
+        through = np.zeros(frame.shape, dtype=bool)  # where the scan alone sees free space
         if scan is not None:
             local = inv.compose(here)
-            view = overlay(grid, local, scan, self.cfg.grid)
-            (r0, r1, c0, c1), free = view
+            (r0, r1, c0, c1), free = overlay(grid, local, scan, self.cfg.grid)
+            through[r0:r1, c0:c1] = free
             part = grid.logodds[r0:r1, c0:c1]
             part[free & (part > self.cfg.grid.known_threshold)] = self.cfg.grid.l_min
             seen.append(frame.xy_to_cell(transform_xy(local, scan.points())))
         if marks is not None and len(marks):
             at = frame.xy_to_cell(transform_xy(inv, np.asarray(marks, dtype=float)))
             at = at[frame.contains(at)]
-            if view is not None:
-                at = at[~_seen_through(at, *view)]
+            at = at[~through[at[:, 0], at[:, 1]]]
             grid.logodds[at[:, 0], at[:, 1]] = self.cfg.grid.l_max
             seen.append(at)
         tri = grid.tristate()
