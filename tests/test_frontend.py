@@ -1,18 +1,20 @@
 """The shared SLAM front end (slam/frontend.py): information fusion, the chi-square gate,
-laser odometry along a leg against wheel odometry, and registration of an arrival with
-earlier scans into the pose graph."""
+laser odometry along a leg against wheel odometry, registration of an arrival with
+earlier scans into the pose graph, and the scan match of an arrival against an earlier view
+however far off the graph's prediction is."""
 
 from __future__ import annotations
 
 import math
 
+import cv2
 import gtsam
 import numpy as np
 import pytest
 
-from explore_slam.config import MotionConfig, SensorConfig, SlamConfig
+from explore_slam.config import GridConfig, MotionConfig, SensorConfig, SlamConfig
 from explore_slam.sim.lidar import Lidar, Scan
-from explore_slam.slam.frontend import FrontEnd, fuse, within_gate
+from explore_slam.slam.frontend import FrontEnd, fuse, scan_map, within_gate
 from explore_slam.slam.icp import prepare
 from explore_slam.slam.pose_graph import PoseGraph
 from explore_slam.world import World
@@ -251,3 +253,113 @@ def test_prediction_covariance_is_asked_only_for_registrations_that_pass_icp(
     assert asked == []
     assert fe.register_with(g, 1, scans[1].points(), [(0, prepare(scans[0].points()))]) == 1
     assert asked == [(0, 1)]
+
+
+def test_icp_basin_known_answers() -> None:
+    # slam.icp_first: k sigmas of the prior (k = match_window_sigmas = 3), in x/y along the
+    # widest direction plus in heading at the scan's range, within icp_max_distance_m (0.3).
+    fe = _frontend()
+    inside = np.diag([0.05**2, 0.02**2, 0.01**2])  # 3 * (0.05 + 4 * 0.01) = 0.27 m
+    assert fe.within_icp_basin(inside, 4.0)
+    assert not fe.within_icp_basin(inside, 6.0)  # 3 * (0.05 + 0.06) = 0.33 m
+    wide_y = np.diag([0.02**2, 0.09**2, 0.0])  # the widest direction counts: 0.27, then 0.33
+    assert fe.within_icp_basin(wide_y, 5.0)
+    assert not fe.within_icp_basin(np.diag([0.02**2, 0.11**2, 0.0]), 5.0)
+    rot = np.array([[0.5, 0.0], [0.0, 1.0]]) @ np.array([[0.0, -1.0], [1.0, 0.0]])
+    skew = np.eye(3) * 1e-8
+    skew[:2, :2] = rot @ np.diag([0.11**2, 0.01**2]) @ rot.T / 0.25  # still 0.11 m at most
+    assert not fe.within_icp_basin(skew, 1.0)
+    assert not fe.within_icp_basin(np.full((3, 3), np.nan), 1.0)
+    for off in (SlamConfig(icp_first=False), SlamConfig(icp=False)):
+        assert not FrontEnd(off, MotionConfig(), RANGE_SIGMA).within_icp_basin(inside, 4.0)
+
+
+def _view(scans: list[Scan], g: PoseGraph, k: int) -> tuple[object, object, object]:
+    """What FrontEnd.match asks of view ``k``: its scan prepared for ICP, its pose, and its
+    scan as a map in its own frame with that frame's pose (counting the maps asked for)."""
+    made: list[int] = []
+
+    def grid():  # type: ignore[no-untyped-def]
+        made.append(k)
+        return scan_map(scans[k], RES, 8.0, GridConfig(), SlamConfig()), g.pose(k)
+
+    return (lambda: prepare(scans[k].points())), grid, made
+
+
+def test_match_far_outside_icps_basin_is_found_by_the_correlative_search() -> None:
+    truth, scans, fe, g = _two_scans_half_a_metre_apart()
+    # Wheel odometry 0.6 m and 0.05 rad off the truth, with a wide covariance: ICP from the
+    # prediction would start outside its basin (0.3 m).
+    off = gtsam.Pose2(0.45, -0.4, 0.05)
+    wide = np.diag([0.35**2, 0.35**2, 0.06**2])
+    g.add_odometry(0, 1, truth[0].between(truth[1]).compose(off), 0.5, wide)
+    g.optimize()
+    assert not fe.within_icp_basin(g.between_covariance(0, 1), 5.0)
+    ref, grid, made = _view(scans, g, 0)
+    m = fe.match(g, 0, 1, scans[1], ref, g.pose(0), grid, GridConfig().hit_extension_m)
+    assert m is not None and m.ok and made == [0]
+    assert np.isfinite(m.score)  # the correlative search made it, ICP polished it
+    xy, th = _err(truth[0].between(truth[1]), m.pose)
+    assert xy < 0.03 and th < 0.01
+    # The loop factor made of it pulls the graph onto the truth.
+    g.add_loop(0, 1, m.pose, m.covariance, m.floor)
+    g.optimize()
+    xy, th = _err(truth[0].between(truth[1]), g.pose(1))
+    assert xy < 0.03 and th < 0.01
+
+
+def test_match_within_icps_basin_is_icp_alone_and_makes_no_map() -> None:
+    truth, scans, fe, g = _two_scans_half_a_metre_apart()
+    near = gtsam.Pose2(0.05, 0.03, 0.005)
+    narrow = np.diag([0.04**2, 0.04**2, 0.005**2])  # 3 * (0.04 + 6 * 0.005) = 0.21 m
+    g.add_odometry(0, 1, truth[0].between(truth[1]).compose(near), 0.5, narrow)
+    g.optimize()
+    ref, grid, made = _view(scans, g, 0)
+    m = fe.match(g, 0, 1, scans[1], ref, g.pose(0), grid, GridConfig().hit_extension_m)
+    assert m is not None and m.ok and made == []
+    assert math.isnan(m.score) and m.floor is not None
+    xy, th = _err(truth[0].between(truth[1]), m.pose)
+    assert xy < 0.02 and th < 0.005
+
+
+def test_match_the_gate_refuses_is_not_ok() -> None:
+    truth, scans, fe, g = _two_scans_half_a_metre_apart()
+    # The graph is sure of a relative pose 0.15 m off: the match finds the truth, the gate
+    # refuses it.
+    sure = np.diag([1e-3**2] * 3)
+    odometry = truth[0].between(truth[1]).compose(gtsam.Pose2(0.15, 0.0, 0.0))
+    g.add_odometry(0, 1, odometry, 0.5, sure, floor_sigmas=np.array([1e-3, 1e-3, 1e-3]))
+    ref, grid, _ = _view(scans, g, 0)
+    m = fe.match(g, 0, 1, scans[1], ref, g.pose(0), grid, GridConfig().hit_extension_m)
+    assert m is not None and not m.ok
+
+
+def test_match_of_a_scan_that_returns_too_little_is_none() -> None:
+    truth, scans, fe, g = _two_scans_half_a_metre_apart()
+    g.add_odometry(0, 1, truth[0].between(truth[1]), 0.5)
+    g.optimize()
+    few = scans[1].hits.copy()
+    few[np.flatnonzero(few)[9:]] = False  # nine returns
+    empty = Scan(scans[1].angles, scans[1].ranges, few, scans[1].max_range)
+    ref, grid, made = _view(scans, g, 0)
+    assert fe.match(g, 0, 1, empty, ref, g.pose(0), grid, 0.05) is None and made == []
+
+
+def test_scan_map_is_the_scan_in_its_own_frame() -> None:
+    rng = np.random.default_rng(3)
+    world = room_world()
+    pose = gtsam.Pose2(4.0, 5.0, 0.7)
+    scan = _scan(world, pose, rng)
+    mm = scan_map(scan, RES, 8.0, GridConfig(), SlamConfig())
+    grid = mm.grid
+    assert (
+        grid.resolution == RES
+        and grid.frame.contains(grid.frame.xy_to_cell(np.zeros((1, 2)))).all()
+    )
+    # Every hit endpoint (robot frame) lies on an occupied cell or next to one, none far
+    # from the sensor's frame; the sensor's cell is free.
+    rc = grid.frame.xy_to_cell(scan.points())
+    near = cv2.dilate(grid.occupied_mask().view(np.uint8), np.ones((3, 3), np.uint8))
+    assert near.view(bool)[rc[:, 0], rc[:, 1]].all()
+    r0, c0 = grid.frame.xy_to_cell(np.zeros((1, 2)))[0]
+    assert grid.free_mask()[r0, c0]

@@ -677,27 +677,6 @@ def test_neighbours_are_registered_by_the_shared_front_end(monkeypatch: pytest.M
     assert sum(len(r) for _, r, _, _ in calls) > 0
 
 
-def test_icp_basin_known_answers() -> None:
-    # slam.icp_first: k sigmas of the prior (k = match_window_sigmas = 3), in x/y along the
-    # widest direction plus in heading at the scan's range, within icp_max_distance_m (0.3).
-    cfg = {"world": "tiny", "grid": {"resolution_m": 0.05}}
-    strat = LocalTreeStrategy(parse_config(cfg))
-    inside = np.diag([0.05**2, 0.02**2, 0.01**2])  # 3 * (0.05 + 4 * 0.01) = 0.27 m
-    assert strat._within_icp_basin(inside, 4.0)
-    assert not strat._within_icp_basin(inside, 6.0)  # 3 * (0.05 + 0.06) = 0.33 m
-    wide_y = np.diag([0.02**2, 0.09**2, 0.0])  # the widest direction counts: 0.27, then 0.33
-    assert strat._within_icp_basin(wide_y, 5.0)
-    assert not strat._within_icp_basin(np.diag([0.02**2, 0.11**2, 0.0]), 5.0)
-    rot = np.array([[0.5, 0.0], [0.0, 1.0]]) @ np.array([[0.0, -1.0], [1.0, 0.0]])
-    skew = np.eye(3) * 1e-8
-    skew[:2, :2] = rot @ np.diag([0.11**2, 0.01**2]) @ rot.T / 0.25  # still 0.11 m at most
-    assert not strat._within_icp_basin(skew, 1.0)
-    assert not strat._within_icp_basin(np.full((3, 3), np.nan), 1.0)
-    for off in ({"icp_first": False}, {"icp": False}):
-        plain = LocalTreeStrategy(parse_config({**cfg, "slam": off}))
-        assert not plain._within_icp_basin(inside, 4.0)
-
-
 def test_icp_first_matches_are_as_true_as_the_correlative_search(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

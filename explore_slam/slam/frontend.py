@@ -17,7 +17,11 @@ does with the corrected poses afterwards:
   ``slam.corrupt_loop_fraction`` injects wrong matches first (:mod:`explore_slam.slam.faults`);
 * :meth:`FrontEnd.register_with`: an arrival registered by ICP against earlier arrivals'
   scans from the graph's prediction, each registration that passes both added as a robust
-  factor.
+  factor;
+* :meth:`FrontEnd.match`: an arrival matched against an earlier view however far the graph's
+  prediction may be off: a correlative search of that view's map over the prediction's
+  window, polished by ICP; ICP alone when the prediction is within ICP's basin
+  (:meth:`FrontEnd.within_icp_basin`). The loop closures of every planner go through it.
 
 Frames and conventions are those of :mod:`explore_slam.slam.pose_graph`: ``gtsam.Pose2`` in
 metres and radians, covariances (3, 3) in GTSAM's tangent convention (x, y in the frame of
@@ -27,12 +31,14 @@ the later pose, then heading).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
-from explore_slam.config import MotionConfig, SlamConfig
+from explore_slam.config import GridConfig, MotionConfig, SlamConfig
+from explore_slam.grid import GridFrame, OccupancyGrid
 from explore_slam.sim.lidar import Scan
 from explore_slam.slam.faults import FaultModel
 from explore_slam.slam.icp import (
@@ -44,8 +50,42 @@ from explore_slam.slam.icp import (
 )
 from explore_slam.slam.odometry import leg_covariance, propagate
 from explore_slam.slam.pose_graph import PoseGraph
+from explore_slam.slam.scan_match import (
+    MatchMap,
+    match_scan,
+    prepare_map,
+    prior_sigmas,
+    window_from_covariance,
+)
 
-__all__ = ["FrontEnd", "LaserLeg", "fuse", "gate_distance", "within_gate"]
+__all__ = [
+    "FrontEnd",
+    "LaserLeg",
+    "LoopMeasurement",
+    "fuse",
+    "gate_distance",
+    "scan_map",
+    "within_gate",
+]
+
+#: Points a scan must return for a match to be tried.
+_MIN_MATCH_POINTS = 10
+
+
+@dataclass(frozen=True)
+class LoopMeasurement:
+    """A scan match (:meth:`FrontEnd.match`): the robot's pose relative to an earlier view."""
+
+    pose: gtsam.Pose2
+    covariance: np.ndarray
+    """(3, 3) in GTSAM's convention (x, y in the robot's frame, then heading)."""
+    score: float
+    """The correlative match's score; NaN for a match made by ICP alone
+    (``slam.icp_first``)."""
+    ok: bool
+    """It passed every check and the chi-square gate: a loop factor may be made of it."""
+    floor: np.ndarray | None = None
+    """Floor sigmas (x, y, heading) of the factor; None for the pose graph's loop floors."""
 
 
 def fuse(
@@ -286,6 +326,98 @@ class FrontEnd:
             graph.add_loop(k, key, pose, cov, self.icp_floor)
             added += 1
         return added
+
+    def within_icp_basin(self, cov: np.ndarray, range_m: float) -> bool:
+        """Whether a match with the prior ``cov`` (3, 3, GTSAM's convention) needs no
+        correlative search (``slam.icp_first``): ``match_window_sigmas`` standard deviations
+        of it, in x/y (the widest direction) plus in heading at ``range_m`` (metres), are
+        within ICP's first pairing distance, ``icp_max_distance_m``."""
+        s = self.slam
+        sigmas = prior_sigmas(cov) if s.icp and s.icp_first else None
+        if sigmas is None:
+            return False
+        spread = sigmas[0] + range_m * sigmas[1]
+        return s.match_window_sigmas * spread <= s.icp_max_distance_m
+
+    def match(
+        self,
+        graph: PoseGraph,
+        i: int,
+        key: int,
+        scan: Scan,
+        reference: Callable[[], ReferenceScan | None],
+        view_pose: gtsam.Pose2,
+        match_map: Callable[[], tuple[MatchMap, gtsam.Pose2]],
+        hit_extension_m: float,
+    ) -> LoopMeasurement | None:
+        """Match arrival ``key``'s ``scan`` against the view of pose ``i``: where is the
+        robot in that view's frame? None when the scan returns too little to try.
+
+        ``view_pose`` is the view's pose in the estimate frame the match is read against;
+        ``reference()`` gives the view's scan prepared for ICP (None if it has none),
+        ``match_map()`` its map prepared for the correlative matcher and the pose of that
+        map's frame in the estimate frame. Both are asked for only when needed.
+
+        A correlative search of the map over the window of the prediction's covariance
+        (:func:`~explore_slam.slam.scan_match.window_from_covariance`), polished by ICP
+        against the reference: where the two disagree (the faces of a thin wall, a repeated
+        structure) or ICP finds too little to pair, neither is trusted. When the prediction
+        is narrower than ICP's basin (:meth:`within_icp_basin`), ICP alone from it. Either
+        then passes the chi-square gate (:meth:`verify`) or is not ``ok``.
+        """
+        # Endpoints pushed like the mapped hits, so they meet the map's wall cells squarely.
+        r = scan.ranges[scan.hits] + hit_extension_m
+        a = scan.angles[scan.hits]
+        pts = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+        if len(pts) < _MIN_MATCH_POINTS:
+            return None
+        s = self.slam
+        cov = graph.between_covariance(i, key)
+        if self.within_icp_basin(cov, float(np.median(r))):
+            # The prediction is as good a start as a correlative search would give ICP.
+            ref = reference()
+            icp = None if ref is None else self.register(scan.points(), ref, graph.between(i, key))
+            if icp is None:
+                return LoopMeasurement(gtsam.Pose2(), cov, math.nan, False)
+            measured, ok = self.verify(graph, i, key, cov, icp[0], icp[1], scan.points())
+            return LoopMeasurement(measured, icp[1], math.nan, ok, self.icp_floor)
+        prepared, map_pose = match_map()
+        wxy, wth = window_from_covariance(cov, s)
+        prior = map_pose.between(graph.pose(key))
+        found = match_scan(pts, prepared, prior, wxy, wth, s)
+        measured = view_pose.between(map_pose.compose(found.pose))
+        m_cov, floor = found.tangent_covariance(), None
+        ok = found.ok
+        if ok and s.icp:
+            ref = reference()
+            refined = None if ref is None else self.register(scan.points(), ref, measured)
+            res = prepared.grid.resolution
+            ok = refined is not None and _near(refined[0], measured, 1.5 * res, 0.02)
+            if refined is not None and ok:
+                measured, m_cov, floor = refined[0], refined[1], self.icp_floor
+        if ok:  # the chi-square gate (verify: where wrong matches are injected)
+            measured, ok = self.verify(graph, i, key, cov, measured, m_cov, scan.points())
+        return LoopMeasurement(measured, m_cov, found.score, ok, floor)
+
+
+def scan_map(
+    scan: Scan, resolution: float, half_m: float, grid: GridConfig, slam: SlamConfig
+) -> MatchMap:
+    """One scan as a map in its own robot frame (``half_m`` metres on each side of the
+    sensor, hits marked ``grid.hit_extension_m`` past the range), prepared for the
+    correlative matcher: the view :meth:`FrontEnd.match` matches a later arrival against
+    (its frame's pose is the scan's pose). Rasterised from the scan itself, so nothing is
+    resampled and it never goes stale when the pose graph moves the scan."""
+    frame = GridFrame.around((0.0, 0.0), half_m, resolution)
+    out = OccupancyGrid.empty(frame, grid)
+    out.integrate_scan(gtsam.Pose2(), scan.angles, scan.ranges, scan.hits, grid.hit_extension_m)
+    return prepare_map(out, slam.match_window_max_m)
+
+
+def _near(a: gtsam.Pose2, b: gtsam.Pose2, xy_m: float, theta_rad: float) -> bool:
+    """``a`` within ``xy_m`` metres and ``theta_rad`` radians of ``b``."""
+    d = a.between(b)
+    return math.hypot(d.x(), d.y()) <= xy_m and abs(d.theta()) <= theta_rad
 
 
 #: A laser leg after a scan: that scan's odometry from the departure, the leg's relative pose

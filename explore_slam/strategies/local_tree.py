@@ -51,16 +51,10 @@ from explore_slam.frontier import (
 from explore_slam.grid import GridFrame, OccupancyGrid, box_around, transform_xy
 from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
-from explore_slam.slam.frontend import FrontEnd, LaserLeg
+from explore_slam.slam.frontend import FrontEnd, LaserLeg, LoopMeasurement
 from explore_slam.slam.icp import ReferenceScan, prepare
 from explore_slam.slam.pose_graph import PoseGraph, moved_rows
-from explore_slam.slam.scan_match import (
-    MatchMap,
-    match_scan,
-    prepare_map,
-    prior_sigmas,
-    window_from_covariance,
-)
+from explore_slam.slam.scan_match import MatchMap, prepare_map
 from explore_slam.strategies.base import (
     DONE,
     DOWN,
@@ -112,21 +106,6 @@ class LoopClosure:
     score: float
     key_from: int
     key_to: int
-
-
-@dataclass(frozen=True)
-class LoopMeasurement:
-    """A verified scan match as a loop factor: the robot's pose relative to a node."""
-
-    pose: gtsam.Pose2
-    covariance: np.ndarray
-    """(3, 3) in GTSAM's convention (x, y in the robot's frame, then heading)."""
-    score: float
-    """The correlative match's score; NaN for a match made by ICP alone
-    (``slam.icp_first``)."""
-    ok: bool
-    floor: np.ndarray | None = None
-    """Floor sigmas (x, y, heading) of the factor; None for the pose graph's loop floors."""
 
 
 class LocalTreeStrategy(Strategy):
@@ -730,67 +709,30 @@ class LocalTreeStrategy(Strategy):
     def _match(self, node: int, key: int, scan: Scan) -> LoopMeasurement | None:
         """Match the arrival scan against ``node``'s map: where is the robot in its frame?
 
-        A correlative search of the node's own grid over the prior's window, polished by ICP
-        against the node's scan; or, when the prior is narrower than ICP's basin
-        (``slam.icp_first``), ICP alone from the pose graph's prediction. Either passes the
-        chi-square gate (:meth:`FrontEnd.verify`) or adds nothing."""
-        # Endpoints pushed like the mapped hits, so they meet the map's wall cells squarely.
-        r = scan.ranges[scan.hits] + self.cfg.grid.hit_extension_m
-        a = scan.angles[scan.hits]
-        pts = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
-        if len(pts) < 10:
-            return None
-        i = self.node_key[node]
-        cov = self.graph.between_covariance(i, key)
-        if self._within_icp_basin(cov, float(np.median(r))):
-            # The prediction is as good a start as a correlative search would give ICP.
-            icp = self._icp(node, scan, self.graph.between(i, key))
-            if icp is None:
-                return LoopMeasurement(gtsam.Pose2(), cov, math.nan, False)
-            measured, ok = self.frontend.verify(
-                self.graph, i, key, cov, icp[0], icp[1], scan.points()
-            )
-            return LoopMeasurement(measured, icp[1], math.nan, ok, icp[2])
-        # The map is rendered in the estimate frame, whose cell lattice the node grids share,
-        # so the reference is not resampled by the node's heading; the measurement is then
-        # expressed relative to the node.
+        :meth:`FrontEnd.match`: a correlative search of the node's own grid over the prior's
+        window, polished by ICP against the node's scan; or, when the prior is narrower than
+        ICP's basin (``slam.icp_first``), ICP alone from the pose graph's prediction."""
         ref = self.node_estimate(node)
-        frame = GridFrame.around((ref.x(), ref.y()), self._local_half + 2.0, self.res)
-        # The node's own grid only: a merged map carries the residual errors of every merge,
-        # and matching against it would fold them into the loop measurement.
-        grid = self.atlas.render([(node, ref)], gtsam.Pose2(), frame)
-        wxy, wth = window_from_covariance(cov, self.cfg.slam)
-        found = match_scan(
-            pts, self._match_map(node, grid), self.graph.pose(key), wxy, wth, self.cfg.slam
-        )
-        measured = ref.between(found.pose)
-        m_cov, floor = found.tangent_covariance(), None
-        ok = found.ok
-        if ok and self.cfg.slam.icp:
-            # ICP polishes the correlative answer within its basin. Where the two disagree
-            # (the faces of a thin wall, a repeated structure) or ICP finds too little to
-            # pair, neither is trusted.
-            refined = self._icp(node, scan, measured)
-            ok = refined is not None and _near(refined[0], measured, 1.5 * self.res, 0.02)
-            if refined is not None and ok:
-                measured, m_cov, floor = refined
-        if ok:  # the chi-square gate (FrontEnd.verify: where wrong matches are injected)
-            measured, ok = self.frontend.verify(
-                self.graph, i, key, cov, measured, m_cov, scan.points()
-            )
-        return LoopMeasurement(measured, m_cov, found.score, ok, floor)
 
-    def _within_icp_basin(self, cov: np.ndarray, range_m: float) -> bool:
-        """Whether a match with the prior ``cov`` (3, 3, GTSAM's convention) needs no
-        correlative search (``slam.icp_first``): ``match_window_sigmas`` standard deviations
-        of it, in x/y (the widest direction) plus in heading at ``range_m`` (metres), are
-        within ICP's first pairing distance, ``icp_max_distance_m``."""
-        s = self.cfg.slam
-        sigmas = prior_sigmas(cov) if s.icp and s.icp_first else None
-        if sigmas is None:
-            return False
-        spread = sigmas[0] + range_m * sigmas[1]
-        return s.match_window_sigmas * spread <= s.icp_max_distance_m
+        def grid() -> tuple[MatchMap, gtsam.Pose2]:
+            # Rendered in the estimate frame, whose cell lattice the node grids share, so the
+            # reference is not resampled by the node's heading. The node's own grid only: a
+            # merged map carries the residual errors of every merge, and matching against it
+            # would fold them into the loop measurement.
+            frame = GridFrame.around((ref.x(), ref.y()), self._local_half + 2.0, self.res)
+            rendered = self.atlas.render([(node, ref)], gtsam.Pose2(), frame)
+            return self._match_map(node, rendered), gtsam.Pose2()
+
+        return self.frontend.match(
+            self.graph,
+            self.node_key[node],
+            key,
+            scan,
+            lambda: self._ref(node) if node in self._scans else None,
+            ref,
+            grid,
+            self.cfg.grid.hit_extension_m,
+        )
 
     def _match_map(self, node: int, grid: OccupancyGrid) -> MatchMap:
         """``grid`` (``node``'s own grid rendered for a match) prepared for the correlative
@@ -810,18 +752,6 @@ class LocalTreeStrategy(Strategy):
         while len(self._match_maps) > _MATCH_MAPS_KEPT:
             del self._match_maps[next(iter(self._match_maps))]
         return mm
-
-    def _icp(
-        self, node: int, scan: Scan, guess: gtsam.Pose2
-    ) -> tuple[gtsam.Pose2, np.ndarray, np.ndarray] | None:
-        """ICP of ``scan`` against ``node``'s own scan from ``guess`` (the arrival in the node's
-        frame): ``(pose, covariance, floor sigmas)`` if it passes ``slam.icp_*``, else None."""
-        if node not in self._scans:
-            return None
-        found = self.frontend.register(scan.points(), self._ref(node), guess)
-        if found is None:
-            return None
-        return found[0], found[1], self.frontend.icp_floor
 
     def _ref(self, node: int) -> ReferenceScan:
         """``node``'s own scan prepared for ICP (made on first use)."""
@@ -1568,12 +1498,6 @@ def _apply(pose: gtsam.Pose2, xy: tuple[float, float] | np.ndarray) -> tuple[flo
     """A point of ``pose``'s frame in the outer frame."""
     p = pose.transformFrom(gtsam.Point2(float(xy[0]), float(xy[1])))
     return (float(p[0]), float(p[1]))
-
-
-def _near(a: gtsam.Pose2, b: gtsam.Pose2, xy_m: float, theta_rad: float) -> bool:
-    """``a`` within ``xy_m`` metres and ``theta_rad`` radians of ``b``."""
-    d = a.between(b)
-    return math.hypot(d.x(), d.y()) <= xy_m and abs(d.theta()) <= theta_rad
 
 
 class _Positions(Mapping[int, tuple[float, float]]):
