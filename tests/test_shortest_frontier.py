@@ -379,3 +379,41 @@ def test_sf_with_slam_is_deterministic(corridor_full: RunResult) -> None:
     keys = ("status", "coverage", "map_accuracy", "ate_rmse_m", "n_measurements", "n_nodes")
     assert {k: again[k] for k in keys} == {k: corridor_full.result[k] for k in keys}
     assert again["travel_distance_m"] == corridor_full.result["travel_distance_m"]
+
+
+def test_sf_closes_a_loop_its_prediction_misses_by_more_than_icps_basin() -> None:
+    # The shared front end's match (FrontEnd.match) for SF's neighbours: back near its start
+    # after a leg whose wheel odometry is 0.6 m and 0.05 rad off, with a wide covariance, ICP
+    # from the prediction would start outside its basin; the correlative search of the first
+    # scan's map finds the truth, and the graph follows it.
+    wide = {"odom_sigma_xy_per_m": 0.2, "odom_sigma_theta_per_m": 0.02}
+    cfg = parse_config({"world": "tiny", "planner": "sf", "slam": wide}).effective()
+    cfg.grid.resolution_m = 0.1
+    sf = ShortestFrontierStrategy(cfg)
+    a, b = gtsam.Pose2(5.05, 0.95, 0.0), gtsam.Pose2(7.05, 0.95, 0.0)
+    c = gtsam.Pose2(5.45, 1.05, 0.1)
+    sf.arrive(_scan_at("tiny", a, cfg), None, 0.0)
+    sf.arrive(_scan_at("tiny", b, cfg), a.between(b), 2.0)
+    off = gtsam.Pose2(0.45, -0.4, 0.05)
+    sf.arrive(_scan_at("tiny", c, cfg), b.between(c).compose(off), 1.6)
+    assert sf.graph is not None and sf.graph.n_loops >= 1
+    d = a.between(c).between(sf.graph.pose(2))
+    assert math.hypot(d.x(), d.y()) < 0.05 and abs(d.theta()) < 0.01
+
+
+def test_neighbours_of_an_earlier_pass_come_before_the_pass_the_robot_is_on() -> None:
+    # Keys 0-2 pass the origin, 3-5 are 10 m away, 6-9 come back past it; arrival 10 is
+    # there. Earlier pass first (nearest first), then this pass; never key 9 (its leg).
+    sf = ShortestFrontierStrategy(_sf_config(slam={"mode": "full", "neighbour_matches": 4}))
+    xs = [0.0, 0.5, 1.0, 10.0, 10.5, 11.0, 1.2, 0.9, 0.6, 0.3, 0.2]
+    g = sf.graph
+    assert g is not None
+    g.add_prior(0, gtsam.Pose2(xs[0], 0.0, 0.0))
+    for k in range(1, len(xs)):
+        g.add_odometry(k - 1, k, gtsam.Pose2(xs[k] - xs[k - 1], 0.0, 0.0), 1.0)
+    g.optimize()
+    assert sf.neighbours(10) == [0, 1, 2, 8]
+    sf.cfg.slam.neighbour_matches = 2
+    assert sf.neighbours(10) == [0, 1]
+    # With no earlier pass, the pass the robot is on, nearest first.
+    assert sf.neighbours(2) == [0]

@@ -8,15 +8,18 @@ One decision step (:meth:`ShortestFrontierStrategy.arrive`):
 
 1. The shared SLAM front end (:mod:`explore_slam.slam.frontend`, ``slam.mode: full``): the
    arrival becomes a pose-graph key, joined to the last by laser odometry along the leg's
-   trail scans, and registered by ICP with up to ``slam.neighbour_matches`` earlier
-   arrivals within ``slam.neighbour_range_m`` (robust, gated factors); the graph is
-   optimised. The scan goes into a single global log-odds grid at the arrival's corrected
-   pose, and the scans of earlier arrivals the optimisation moved are moved in the grid too
-   (:meth:`ShortestFrontierStrategy.refresh`), so the map follows the pose graph. With
-   ``slam.mode: odometry`` (the paper's baseline) there is no matching: the global map is
-   built at the wheel-odometry poses. The grid grows, in whole cells, whenever the sensor
-   could reach past its border, so a cell keeps its world position and content for the
-   whole run.
+   trail scans, and matched with up to ``slam.neighbour_matches`` earlier arrivals within
+   ``slam.neighbour_range_m`` (:meth:`~explore_slam.slam.frontend.FrontEnd.match`: ICP
+   from the graph's prediction where that is within ICP's basin, else a correlative search
+   of the earlier scan's map over the prediction's window, polished by ICP; each match
+   that passes the chi-square gate is a robust factor, as the tree planner's loop
+   closures are); the graph is optimised. The scan goes into a single global log-odds grid
+   at the arrival's corrected pose, and the scans of earlier arrivals the optimisation
+   moved are moved in the grid too (:meth:`ShortestFrontierStrategy.refresh`), so the map
+   follows the pose graph. With ``slam.mode: odometry`` (the paper's baseline) there is no
+   matching: the global map is built at the wheel-odometry poses. The grid grows, in whole
+   cells, whenever the sensor could reach past its border, so a cell keeps its world
+   position and content for the whole run.
 2. Frontier cells: the same detector as the local maps (:func:`frontier_cells`, Sec. 3.1
    steps 1-2: Canny edges, Eq. 1-2 entropy window).
 3. Grouping (:func:`group_representatives`): touching frontier cells within
@@ -54,6 +57,7 @@ The run ends ``complete`` when no frontier has a usable goal left.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Iterator, Sequence
@@ -79,9 +83,10 @@ from explore_slam.navigation import (
     traversable_mask,
 )
 from explore_slam.sim.lidar import Scan
-from explore_slam.slam.frontend import FrontEnd, LaserLeg
+from explore_slam.slam.frontend import FrontEnd, LaserLeg, scan_map
 from explore_slam.slam.icp import ReferenceScan, prepare
 from explore_slam.slam.pose_graph import PoseGraph, moved_rows
+from explore_slam.slam.scan_match import MatchMap
 from explore_slam.strategies.base import (
     DONE,
     GOAL,
@@ -102,6 +107,9 @@ _GROW_MARGIN_M = 10.0
 
 #: Slack on squared radii (cells^2), so that a distance of exactly the radius counts as within.
 _R2_EPS = 1e-9
+#: Arrival scans kept prepared for the correlative matcher (:meth:`_scan_map`): the arrivals a
+#: robot matches against are the few around it, so this bounds memory however long the run.
+_MATCH_MAPS_KEPT = 32
 
 __all__ = [
     "Choice",
@@ -294,6 +302,9 @@ class ShortestFrontierStrategy(Strategy):
         self._pending: Decision | None = None
         self._refs: dict[int, ReferenceScan] = {}
         """Arrival scans prepared for ICP (search tree, normals), made on first use."""
+        self._match_maps: dict[int, MatchMap] = {}
+        """Arrival scans as maps prepared for the correlative matcher, least recently used
+        first (:meth:`_scan_map`)."""
         self._scans: list[Scan] = []
         self.n_moved_scans = 0
         """Scans moved in the global map after optimisations, in all (:meth:`refresh`)."""
@@ -379,8 +390,8 @@ class ShortestFrontierStrategy(Strategy):
         info: Arrival,
     ) -> None:
         """Arrival ``key`` into the pose graph (the shared front end), optimised: the leg's
-        laser odometry (wheel odometry without a trail), then ICP registrations with the
-        nearest earlier arrivals (:meth:`neighbours`)."""
+        laser odometry (wheel odometry without a trail), then scan matches with the nearest
+        earlier arrivals (:meth:`neighbours`, :meth:`FrontEnd.match`)."""
         graph = self.graph
         assert graph is not None
         s = self.cfg.slam
@@ -404,24 +415,44 @@ class ShortestFrontierStrategy(Strategy):
             leg=self.take_leg(),
         )
         added = 0
-        if s.icp and s.neighbour_matches > 0:
-            refs = [(k, self._ref(k)) for k in self.neighbours(key)]
-            added = self.frontend.register_with(graph, key, scan.points(), refs)
+        if s.neighbour_matches > 0:
+            for k in self.neighbours(key):
+                graph.catch_up()  # the prediction holds every factor so far
+                match = self.frontend.match(
+                    graph,
+                    k,
+                    key,
+                    scan,
+                    functools.partial(self._icp_ref, k),
+                    graph.pose(k),
+                    functools.partial(self._scan_map, k),
+                    self.cfg.grid.hit_extension_m,
+                )
+                if match is not None and match.ok:
+                    graph.add_loop(k, key, match.pose, match.covariance, match.floor)
+                    added += 1
         graph.optimize()
         info.extra["neighbour_factors"] = added
 
     def neighbours(self, key: int) -> list[int]:
         """Up to ``slam.neighbour_matches`` earlier arrivals whose estimates lie within
-        ``slam.neighbour_range_m`` of arrival ``key``'s, nearest first (then by key); not the
-        arrival just before it, which the leg's laser odometry joins already."""
+        ``slam.neighbour_range_m`` of arrival ``key``'s: those of earlier passes through the
+        place first, then those of the pass the robot is on (the arrivals since it was last
+        farther than the range), each nearest first (then by key); not the arrival just
+        before it, which the leg's laser odometry joins already. A match with an earlier
+        pass closes a loop and takes out the drift since; one with the pass the robot is
+        on only refines a chain the laser odometry holds already."""
         assert self.graph is not None
         s = self.cfg.slam
         est = self.graph.pose_array()
         if key < 2:
             return []
         d = np.hypot(est[: key - 1, 0] - est[key, 0], est[: key - 1, 1] - est[key, 1])
-        near = np.flatnonzero(d <= s.neighbour_range_m)
-        order = near[np.lexsort((near, d[near]))]
+        inside = d <= s.neighbour_range_m
+        near = np.flatnonzero(inside)
+        away = np.flatnonzero(~inside)
+        this_pass = away.max() + 1 if away.size else 0
+        order = near[np.lexsort((near, d[near], near >= this_pass))]
         return [int(k) for k in order[: s.neighbour_matches]]
 
     def _ref(self, key: int) -> ReferenceScan:
@@ -429,6 +460,25 @@ class ShortestFrontierStrategy(Strategy):
         if ref is None:
             ref = self._refs[key] = prepare(self._scans[key].points())
         return ref
+
+    def _icp_ref(self, key: int) -> ReferenceScan | None:
+        """:meth:`_ref`, or None with ``slam.icp`` off (the match is then correlative only)."""
+        return self._ref(key) if self.cfg.slam.icp else None
+
+    def _scan_map(self, key: int) -> tuple[MatchMap, gtsam.Pose2]:
+        """Arrival ``key``'s scan as a map in its own frame, prepared for the correlative
+        matcher (:func:`~explore_slam.slam.frontend.scan_map`, as wide as a search window
+        can reach), and that frame's pose (the arrival's estimate). The maps are kept for
+        the :data:`_MATCH_MAPS_KEPT` arrivals matched most recently."""
+        mm = self._match_maps.pop(key, None)
+        if mm is None:
+            half = self.cfg.sensor.max_range_m + self.cfg.slam.match_window_max_m + 2 * self.res
+            mm = scan_map(self._scans[key], self.res, half, self.cfg.grid, self.cfg.slam)
+        self._match_maps[key] = mm
+        while len(self._match_maps) > _MATCH_MAPS_KEPT:
+            del self._match_maps[next(iter(self._match_maps))]
+        assert self.graph is not None
+        return mm, self.graph.pose(key)
 
     # -------------------------------------------------------------- global map
     def _place(self, scan: Scan, pose: gtsam.Pose2) -> None:
