@@ -412,3 +412,115 @@ def test_an_approach_found_in_a_window_around_its_group_is_the_whole_maps() -> N
                     assert got == want
                     found += want is not None
     assert found > 50
+
+
+# ------------------------------------------------------------- the check near the robot
+
+
+class _FixedMap:
+    """A strategy's map fixed by hand (log-odds on a 0.2 m lattice): just what the
+    completion check of :class:`~explore_slam.strategies.base.Strategy` reads."""
+
+    def __init__(self, logodds: np.ndarray, res: float):
+        from explore_slam.grid import OccupancyGrid
+
+        self.grid = OccupancyGrid(logodds, GridFrame(res, (0.0, 0.0), logodds.shape))
+
+
+def _stub(world: _FixedMap, robot_xy: tuple[float, float], window_m: float = 8.0):
+    from explore_slam.grid import OccupancyGrid
+    from explore_slam.strategies.base import Strategy
+
+    cfg = parse_config({"world": "tiny", "planner": "sf", "explorer": {"window_m": window_m}})
+    cfg.grid.resolution_m = world.grid.resolution
+    here = gtsam.Pose2(robot_xy[0], robot_xy[1], 0.0)
+
+    class Stub(Strategy):
+        name = "stub"
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.cfg = cfg
+            self.export_frame = (world.grid.frame, gtsam.Pose2())
+            self.rendered: list[tuple[int, int]] = []
+
+        def arrive(self, scan, odometry, distance_m, trail=()):  # type: ignore[no-untyped-def]
+            raise NotImplementedError
+
+        def arrival_estimates(self) -> list[gtsam.Pose2]:
+            return [here]
+
+        def estimate(self) -> gtsam.Pose2:
+            return here
+
+        def odometry_estimates(self) -> list[gtsam.Pose2]:
+            return [here]
+
+        def final_map(self, frame, frame_pose, near=None):  # type: ignore[no-untyped-def]
+            self.rendered.append(frame.shape)
+            out = np.zeros(frame.shape, dtype=np.float32)
+            res = frame.resolution
+            dr = round((world.grid.frame.origin[1] - frame.origin[1]) / res)
+            dc = round((world.grid.frame.origin[0] - frame.origin[0]) / res)
+            rows, cols = world.grid.shape
+            r0, c0 = max(dr, 0), max(dc, 0)
+            r1, c1 = min(dr + rows, frame.shape[0]), min(dc + cols, frame.shape[1])
+            out[r0:r1, c0:c1] = world.grid.logodds[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+            return OccupancyGrid(out, frame, cfg.grid)
+
+        @property
+        def n_nodes(self) -> int:
+            return 0
+
+    return Stub(), here
+
+
+def _pockets_world(res: float = 0.2) -> _FixedMap:
+    """70 x 70 m of known free space walled round, with unknown pockets (2 x 2 m, walled
+    on three sides) whose open side faces the centre at 6, 16 and 27 m from it."""
+    n = round(70 / res)
+    lo = np.full((n, n), -2.0, dtype=np.float32)
+    lo[:2, :] = lo[-2:, :] = lo[:, :2] = lo[:, -2:] = 2.0
+    c = n // 2
+    s = round(2 / res)
+    for dist in (6.0, 16.0, 27.0):
+        k = round(dist / res)
+        r0, c0 = c - s // 2, c + k
+        lo[r0 - 1 : r0 + s + 1, c0 : c0 + s + 1] = 2.0  # the walls
+        lo[r0 : r0 + s, c0 : c0 + s] = 0.0  # unknown inside, open towards the centre
+    return _FixedMap(lo, res)
+
+
+@pytest.mark.parametrize("tried", [0, 1, 2])
+def test_the_check_near_the_robot_chooses_what_the_whole_map_does(tried: int) -> None:
+    # The nearest pocket at 6 m, 16 m or 27 m (the nearer ones used up): the boxes around
+    # the robot find the group and the approach the whole map's check does, on a box far
+    # smaller than the map, without the whole map being rendered.
+    world = _pockets_world()
+    centre = (35.1, 35.1)
+    used = [(35.1 + d - 1.0, 35.1) for d in (6.0, 16.0, 27.0)[:tried]]
+    whole, here = _stub(world, centre)
+    whole.tried_xy = list(used)
+    check = whole.remaining_frontier(keep_fields=True)
+    expected = whole._onward_from(check, here)
+    assert expected is not None
+    near, _ = _stub(world, centre)
+    near.tried_xy = list(used)
+    found = near.onward(here)
+    assert found is not None
+    assert found.goal_xy == pytest.approx(expected.goal_xy)
+    assert found.length_m == pytest.approx(expected.length_m)
+    full = check.frame.shape
+    assert near.rendered and all(shape[0] < full[0] for shape in near.rendered)
+    assert near._last_check is None
+
+
+def test_the_check_near_the_robot_leaves_to_the_whole_map_what_no_box_holds() -> None:
+    # Every pocket used up: no box holds a group, and the whole map's check says so.
+    world = _pockets_world()
+    centre = (35.1, 35.1)
+    strategy, here = _stub(world, centre)
+    strategy.tried_xy = [(35.1 + d - 1.0, 35.1) for d in (6.0, 16.0, 27.0)]
+    strategy.cfg.explorer.rescan_radius_m = 3.0
+    assert strategy.onward(here) is None
+    assert strategy._last_check is not None  # the whole map was looked at last

@@ -23,7 +23,7 @@ from explore_slam.completion import (
     path_on_safest,
 )
 from explore_slam.config import GridConfig, RunConfig
-from explore_slam.grid import GridFrame, OccupancyGrid, transform_xy
+from explore_slam.grid import OCCUPIED, GridFrame, OccupancyGrid, transform_xy
 from explore_slam.sim.lidar import Scan
 from explore_slam.slam.frontend import LaserLeg
 
@@ -136,6 +136,20 @@ def assemble(
     for key, pose in placed:
         integrate(grid, inv.compose(pose), scans[key], config)
     return grid
+
+
+def within(
+    placed: list[tuple[int, gtsam.Pose2]], near: tuple[float, float, float] | None
+) -> list[tuple[int, gtsam.Pose2]]:
+    """The scans of ``placed`` (in order) whose pose lies within ``near[2]`` metres of
+    ``(near[0], near[1])`` (estimate frame); all of them when ``near`` is None. A map of a
+    small frame needs only the scans that can reach it (:meth:`Strategy.final_map`)."""
+    if near is None or not placed:
+        return placed
+    x, y, r = near
+    xy = np.array([[p.x(), p.y()] for _, p in placed])
+    keep = np.hypot(xy[:, 0] - x, xy[:, 1] - y) <= r
+    return [p for p, k in zip(placed, keep.tolist(), strict=True) if k]
 
 
 @dataclass(frozen=True)
@@ -435,16 +449,139 @@ class Strategy(ABC):
         completion check finds left with an approach not yet used, and the path to it on the
         check's map (most cautious mask first). Each approach offered is used up at once, so
         the same place is never set out for twice and a run ends after finitely many of
-        these. None when nothing is left to go to."""
+        these. None when nothing is left to go to.
+
+        The check is first made on boxes of the map around the robot, each twice as wide as
+        the last (:meth:`_onward_near`), and on the whole map only when none of them holds
+        a group nearer than its border: a large map's leftovers are mostly near the robot,
+        and the whole map costs what its area does."""
+        near = self._onward_near(here)
+        if near is not None:
+            return near
         check = self.remaining_frontier(keep_fields=True)
         try:
             return self._onward_from(check, here)
         finally:
             check.completion.fields.clear()  # the fields are the size of the map: not kept
 
-    def _onward_from(self, check: FrontierCheck, here: gtsam.Pose2) -> Onward | None:
-        """:meth:`onward` on the check made."""
-        for g in check.completion.open:
+    def _onward_near(self, here: gtsam.Pose2) -> Onward | None:
+        """:meth:`onward` on a box of the check's map around the robot: sides of
+        ``2 * explorer.window_m``, then twice that, and so on while the box is smaller than
+        the map. A box's answer counts only for a group whose path from the robot is shorter
+        than the robot's distance to the box's inner borders less a margin, with its cells
+        that margin inside them too (no group outside could be nearer, and none inside is
+        cut or looked at with the border's blind spot; the margin is the widest goal
+        tolerance, the robot's disc and its clearance, the rescan radius, and what frontier
+        detection reads around a cell). None when no box holds one: the whole map decides."""
+        frame, frame_pose = self.check_frame()
+        res = frame.resolution
+        rows, cols = frame.shape
+        inv = frame_pose.inverse()
+        h = inv.compose(here)
+        rr, rc = map(int, frame.xy_to_cell(np.array([[h.x(), h.y()]]))[0])
+        nav = self.cfg.navigation
+        reach_m = max(nav.goal_tolerance_m, nav.fallback_goal_tolerance_m)
+        reach_m += self.cfg.motion.robot_radius_m + nav.clearance_margin_m
+        reach_m += self.cfg.explorer.rescan_radius_m
+        margin = math.ceil(reach_m / res) + self.cfg.frontier.unknown_opening_cells + 2
+        half = max(1, math.ceil(self.cfg.explorer.window_m / res))
+        estimates = self.arrival_estimates()
+        used = np.array([(p.x(), p.y()) for p in estimates] + self.tried_xy).reshape(-1, 2)
+        while True:
+            r0, r1 = max(rr - half, 0), min(rr + half + 1, rows)
+            c0, c1 = max(rc - half, 0), min(rc + half + 1, cols)
+            if (r0, r1, c0, c1) == (0, rows, 0, cols):
+                return None
+            # Distance to the borders inside the map (the map's own edges are no border).
+            inner = [rr - r0 if r0 > 0 else math.inf, r1 - 1 - rr if r1 < rows else math.inf]
+            inner += [rc - c0 if c0 > 0 else math.inf, c1 - 1 - rc if c1 < cols else math.inf]
+            bound = min(inner) - margin
+            if bound > 0:
+                found = self._onward_in(
+                    here, frame, frame_pose, (r0, r1, c0, c1), used, estimates, bound, margin
+                )
+                if found is not None:
+                    return found
+            half *= 2
+
+    def _onward_in(
+        self,
+        here: gtsam.Pose2,
+        frame: GridFrame,
+        frame_pose: gtsam.Pose2,
+        box: tuple[int, int, int, int],
+        used: np.ndarray,
+        estimates: list[gtsam.Pose2],
+        bound: float,
+        margin: int,
+    ) -> Onward | None:
+        """The check of :meth:`_onward_near` on ``box`` (rows, cols of ``frame``): the
+        nearest open group if its path is shorter than ``bound`` cells, on the most cautious
+        mask, and its cells lie ``margin`` cells inside the box's inner borders, else None.
+        The box's inner borders are walled off, so its masks are no looser than the whole
+        map's: the whole map's check then ranks that group first too."""
+        r0, r1, c0, c1 = box
+        res = frame.resolution
+        part = GridFrame(
+            res, (frame.origin[0] + c0 * res, frame.origin[1] + r0 * res), (r1 - r0, c1 - c0)
+        )
+        xmin, ymin, xmax, ymax = part.extent
+        centre = frame_pose.transformFrom(gtsam.Point2((xmin + xmax) / 2, (ymin + ymax) / 2))
+        half_diag = 0.5 * math.hypot((r1 - r0) * res, (c1 - c0) * res)
+        reach = half_diag + self.cfg.sensor.max_range_m + self.cfg.grid.hit_extension_m + res
+        tri = self.final_map(part, frame_pose, (centre[0], centre[1], reach)).tristate()
+        # The box's inner borders walled off: its masks are then nowhere looser than the whole
+        # map's, so a path in the box is one in the whole map (the map's own edges are kept).
+        if r0 > 0:
+            tri[0, :] = OCCUPIED
+        if r1 < frame.shape[0]:
+            tri[-1, :] = OCCUPIED
+        if c0 > 0:
+            tri[:, 0] = OCCUPIED
+        if c1 < frame.shape[1]:
+            tri[:, -1] = OCCUPIED
+        inv = frame_pose.inverse()
+        here_f = inv.compose(here)
+        robot = tuple(map(int, part.xy_to_cell(np.array([[here_f.x(), here_f.y()]]))[0]))
+        used_xy = transform_xy(inv, used)
+        driven = self._driven_mask(part, inv, estimates)
+        comp = check_completion(
+            tri,
+            res,
+            (robot[0], robot[1]),
+            self.cfg.motion.robot_radius_m,
+            self.cfg.navigation,
+            self.cfg.frontier,
+            used_rc=part.xy_to_cell(used_xy),
+            rescan_radius_m=self.cfg.explorer.rescan_radius_m,
+            driven=driven,
+            keep_fields=True,
+        )
+        opened = comp.open
+        if not opened or opened[0].path_cells >= bound:
+            return None
+        g = opened[0]
+        if not comp.fields or g.tier != next(iter(comp.fields)):
+            # Found only on a looser mask: on the whole map a more cautious one may reach it
+            # by a way round through what the box leaves out, and rank it otherwise.
+            return None
+        rows, cols = part.shape
+        lo = (margin if r0 > 0 else 0, margin if c0 > 0 else 0)
+        hi = (
+            rows - 1 - (margin if r1 < frame.shape[0] else 0),
+            cols - 1 - (margin if c1 < frame.shape[1] else 0),
+        )
+        if (g.cells < lo).any() or (g.cells > hi).any():
+            return None
+        check = FrontierCheck(comp, part, frame_pose, tri, (robot[0], robot[1]), driven)
+        return self._onward_from(check, here, first_only=True)
+
+    def _onward_from(
+        self, check: FrontierCheck, here: gtsam.Pose2, first_only: bool = False
+    ) -> Onward | None:
+        """:meth:`onward` on the check made (``first_only``: its nearest group or nothing)."""
+        groups = check.completion.open
+        for g in groups[:1] if first_only else groups:
             assert g.approach is not None
             gx, gy = map(float, check.to_estimate(np.array([g.approach]))[0])
             self.tried_xy.append((gx, gy))
@@ -527,8 +664,15 @@ class Strategy(ABC):
         """The same poses from odometry alone."""
 
     @abstractmethod
-    def final_map(self, frame: GridFrame, frame_pose: gtsam.Pose2) -> OccupancyGrid:
-        """The whole estimated map rendered over ``frame``, placed at ``frame_pose``."""
+    def final_map(
+        self,
+        frame: GridFrame,
+        frame_pose: gtsam.Pose2,
+        near: tuple[float, float, float] | None = None,
+    ) -> OccupancyGrid:
+        """The whole estimated map rendered over ``frame``, placed at ``frame_pose``.
+        ``near`` ``(x, y, radius)`` (estimate frame, metres): only the scans taken within
+        ``radius`` of ``(x, y)`` (:func:`within`), for a frame no other scan can reach."""
 
     @property
     @abstractmethod

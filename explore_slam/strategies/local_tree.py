@@ -70,6 +70,7 @@ from explore_slam.strategies.base import (
     integrate,
     overlay,
     timed,
+    within,
 )
 from explore_slam.tree import FrontierTree, Node, NodeState, PredictedEdge, format_loop
 
@@ -206,9 +207,14 @@ class LocalTreeStrategy(Strategy):
         p = self.node_estimate(n.parent).compose(n.edge_minus.pose)
         return (p.x(), p.y())
 
-    def final_map(self, frame: GridFrame, frame_pose: gtsam.Pose2) -> OccupancyGrid:
+    def final_map(
+        self,
+        frame: GridFrame,
+        frame_pose: gtsam.Pose2,
+        near: tuple[float, float, float] | None = None,
+    ) -> OccupancyGrid:
         """Every node's scan re-rasterised at its optimised pose (no resampling of grids)."""
-        placed = [(n, self.atlas.estimate(n)) for n in sorted(self._scans)]
+        placed = within([(n, self.atlas.estimate(n)) for n in sorted(self._scans)], near)
         return assemble(self._scans, placed, frame, frame_pose, self.cfg.grid)
 
     # -------------------------------------------------------------- arrival

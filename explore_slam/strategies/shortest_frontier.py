@@ -97,6 +97,7 @@ from explore_slam.strategies.base import (
     Strategy,
     assemble,
     integrate,
+    within,
 )
 
 log = logging.getLogger(__name__)
@@ -346,9 +347,14 @@ class ShortestFrontierStrategy(Strategy):
         # Prepared once, for the leg and for later registrations with this arrival.
         return self.frontend.start_leg(self._scans[-1], self._ref(len(self._scans) - 1))
 
-    def final_map(self, frame: GridFrame, frame_pose: gtsam.Pose2) -> OccupancyGrid:
+    def final_map(
+        self,
+        frame: GridFrame,
+        frame_pose: gtsam.Pose2,
+        near: tuple[float, float, float] | None = None,
+    ) -> OccupancyGrid:
         """Every scan re-rasterised at its estimated pose over ``frame``."""
-        placed = list(enumerate(self.arrival_estimates()))
+        placed = within(list(enumerate(self.arrival_estimates())), near)
         return assemble(dict(enumerate(self._scans)), placed, frame, frame_pose, self.cfg.grid)
 
     # -------------------------------------------------------------- arrival
