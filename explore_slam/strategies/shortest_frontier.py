@@ -9,11 +9,12 @@ One decision step (:meth:`ShortestFrontierStrategy.arrive`):
 1. The shared SLAM front end (:mod:`explore_slam.slam.frontend`, ``slam.mode: full``): the
    arrival becomes a pose-graph key, joined to the last by laser odometry along the leg's
    trail scans, and matched with up to ``slam.neighbour_matches`` earlier arrivals within
-   ``slam.neighbour_range_m`` (:meth:`~explore_slam.slam.frontend.FrontEnd.match`: ICP
-   from the graph's prediction where that is within ICP's basin, else a correlative search
-   of the earlier scan's map over the prediction's window, polished by ICP; each match
-   that passes the chi-square gate is a robust factor, as the tree planner's loop
-   closures are); the graph is optimised. The scan goes into a single global log-odds grid
+   ``slam.neighbour_range_m``, those of an earlier pass through the place first
+   (:meth:`~explore_slam.slam.frontend.FrontEnd.match`, as the tree planner's loop
+   closures: ICP from the graph's prediction where that is within ICP's basin, else a
+   correlative search of the earlier scan's map over the prediction's window, polished by
+   ICP; each match that passes the chi-square gate is a robust factor); the graph is
+   optimised. The scan goes into a single global log-odds grid
    at the arrival's corrected pose, and the scans of earlier arrivals the optimisation
    moved are moved in the grid too (:meth:`ShortestFrontierStrategy.refresh`), so the map
    follows the pose graph. With ``slam.mode: odometry`` (the paper's baseline) there is no
