@@ -372,14 +372,15 @@ class FrontEnd:
         if len(pts) < _MIN_MATCH_POINTS:
             return None
         s = self.slam
+        points = scan.points()
         cov = graph.between_covariance(i, key)
         if self.within_icp_basin(cov, float(np.median(r))):
             # The prediction is as good a start as a correlative search would give ICP.
             ref = reference()
-            icp = None if ref is None else self.register(scan.points(), ref, graph.between(i, key))
+            icp = None if ref is None else self.register(points, ref, graph.between(i, key))
             if icp is None:
                 return LoopMeasurement(gtsam.Pose2(), cov, math.nan, False)
-            measured, ok = self.verify(graph, i, key, cov, icp[0], icp[1], scan.points())
+            measured, ok = self.verify(graph, i, key, cov, icp[0], icp[1], points)
             return LoopMeasurement(measured, icp[1], math.nan, ok, self.icp_floor)
         prepared, map_pose = match_map()
         wxy, wth = window_from_covariance(cov, s)
@@ -390,13 +391,13 @@ class FrontEnd:
         ok = found.ok
         if ok and s.icp:
             ref = reference()
-            refined = None if ref is None else self.register(scan.points(), ref, measured)
+            refined = None if ref is None else self.register(points, ref, measured)
             res = prepared.grid.resolution
             ok = refined is not None and _near(refined[0], measured, 1.5 * res, 0.02)
             if refined is not None and ok:
                 measured, m_cov, floor = refined[0], refined[1], self.icp_floor
         if ok:  # the chi-square gate (verify: where wrong matches are injected)
-            measured, ok = self.verify(graph, i, key, cov, measured, m_cov, scan.points())
+            measured, ok = self.verify(graph, i, key, cov, measured, m_cov, points)
         return LoopMeasurement(measured, m_cov, found.score, ok, floor)
 
 

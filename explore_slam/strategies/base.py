@@ -353,16 +353,34 @@ class Strategy(ABC):
             return self._last_check[1]
         frame, frame_pose = self.check_frame()
         tri = self.final_map(frame, frame_pose).tristate()
+        check = self._check_on(tri, frame, frame_pose, self.estimate(), estimates, keep_fields)
+        self._last_check = (key, check)
+        return check
+
+    def _check_on(
+        self,
+        tri: np.ndarray,
+        frame: GridFrame,
+        frame_pose: gtsam.Pose2,
+        here: gtsam.Pose2,
+        estimates: list[gtsam.Pose2],
+        keep_fields: bool,
+    ) -> FrontierCheck:
+        """:func:`~explore_slam.completion.check_completion` of the map ``tri`` (int8,
+        ``frame.shape``; the frame placed at ``frame_pose``) from the robot at ``here``
+        (estimate frame), the places scanned from (``estimates``) and :attr:`tried_xy`
+        used up, with the legs driven (:meth:`_driven_mask`)."""
         inv = frame_pose.inverse()
-        here = inv.compose(self.estimate())
-        robot_rc = frame.xy_to_cell(np.array([[here.x(), here.y()]]))[0]
+        local = inv.compose(here)
+        robot_rc = frame.xy_to_cell(np.array([[local.x(), local.y()]]))[0]
+        robot = (int(robot_rc[0]), int(robot_rc[1]))
         used = [(p.x(), p.y()) for p in estimates] + self.tried_xy
         used_xy = np.array([inv.transformFrom(gtsam.Point2(*p)) for p in used]).reshape(-1, 2)
         driven = self._driven_mask(frame, inv, estimates)
         comp = check_completion(
             tri,
             frame.resolution,
-            (int(robot_rc[0]), int(robot_rc[1])),
+            robot,
             self.cfg.motion.robot_radius_m,
             self.cfg.navigation,
             self.cfg.frontier,
@@ -371,10 +389,7 @@ class Strategy(ABC):
             driven=driven,
             keep_fields=keep_fields,
         )
-        robot = (int(robot_rc[0]), int(robot_rc[1]))
-        check = FrontierCheck(comp, frame, frame_pose, tri, robot, driven)
-        self._last_check = (key, check)
-        return check
+        return FrontierCheck(comp, frame, frame_pose, tri, robot, driven)
 
     def path_on_map(
         self,
@@ -486,7 +501,6 @@ class Strategy(ABC):
         margin = math.ceil(reach_m / res) + self.cfg.frontier.unknown_opening_cells + 2
         half = max(1, math.ceil(self.cfg.explorer.window_m / res))
         estimates = self.arrival_estimates()
-        used = np.array([(p.x(), p.y()) for p in estimates] + self.tried_xy).reshape(-1, 2)
         while True:
             r0, r1 = max(rr - half, 0), min(rr + half + 1, rows)
             c0, c1 = max(rc - half, 0), min(rc + half + 1, cols)
@@ -498,7 +512,7 @@ class Strategy(ABC):
             bound = min(inner) - margin
             if bound > 0:
                 found = self._onward_in(
-                    here, frame, frame_pose, (r0, r1, c0, c1), used, estimates, bound, margin
+                    here, frame, frame_pose, (r0, r1, c0, c1), estimates, bound, margin
                 )
                 if found is not None:
                     return found
@@ -510,7 +524,6 @@ class Strategy(ABC):
         frame: GridFrame,
         frame_pose: gtsam.Pose2,
         box: tuple[int, int, int, int],
-        used: np.ndarray,
         estimates: list[gtsam.Pose2],
         bound: float,
         margin: int,
@@ -540,23 +553,8 @@ class Strategy(ABC):
             tri[:, 0] = OCCUPIED
         if c1 < frame.shape[1]:
             tri[:, -1] = OCCUPIED
-        inv = frame_pose.inverse()
-        here_f = inv.compose(here)
-        robot = tuple(map(int, part.xy_to_cell(np.array([[here_f.x(), here_f.y()]]))[0]))
-        used_xy = transform_xy(inv, used)
-        driven = self._driven_mask(part, inv, estimates)
-        comp = check_completion(
-            tri,
-            res,
-            (robot[0], robot[1]),
-            self.cfg.motion.robot_radius_m,
-            self.cfg.navigation,
-            self.cfg.frontier,
-            used_rc=part.xy_to_cell(used_xy),
-            rescan_radius_m=self.cfg.explorer.rescan_radius_m,
-            driven=driven,
-            keep_fields=True,
-        )
+        check = self._check_on(tri, part, frame_pose, here, estimates, keep_fields=True)
+        comp = check.completion
         opened = comp.open
         if not opened or opened[0].path_cells >= bound:
             return None
@@ -573,7 +571,6 @@ class Strategy(ABC):
         )
         if (g.cells < lo).any() or (g.cells > hi).any():
             return None
-        check = FrontierCheck(comp, part, frame_pose, tri, (robot[0], robot[1]), driven)
         return self._onward_from(check, here, first_only=True)
 
     def _onward_from(
