@@ -14,7 +14,7 @@ import pytest
 
 from explore_slam.config import GridConfig, MotionConfig, SensorConfig, SlamConfig
 from explore_slam.sim.lidar import Lidar, Scan
-from explore_slam.slam.frontend import FrontEnd, fuse, scan_map, within_gate
+from explore_slam.slam.frontend import FrontEnd, MatchMaps, fuse, scan_map, within_gate
 from explore_slam.slam.icp import prepare
 from explore_slam.slam.pose_graph import PoseGraph
 from explore_slam.world import World
@@ -363,3 +363,33 @@ def test_scan_map_is_the_scan_in_its_own_frame() -> None:
     assert near.view(bool)[rc[:, 0], rc[:, 1]].all()
     r0, c0 = grid.frame.xy_to_cell(np.zeros((1, 2)))[0]
     assert grid.free_mask()[r0, c0]
+
+
+def test_match_maps_keep_the_views_matched_last_and_make_again_what_went_stale() -> None:
+    rng = np.random.default_rng(4)
+    world = room_world()
+    scans = [_scan(world, gtsam.Pose2(3.0 + k, 5.0, 0.0), rng) for k in range(4)]
+    made: list[int] = []
+
+    def make(k: int):  # type: ignore[no-untyped-def]
+        def build():  # type: ignore[no-untyped-def]
+            made.append(k)
+            return scan_map(scans[k], RES, 6.0, GridConfig(), SlamConfig())
+
+        return build
+
+    maps = MatchMaps(kept=2)
+    first = maps.get(0, make(0))
+    assert maps.get(0, make(0)) is first and made == [0]  # kept: not made again
+    maps.get(1, make(1))
+    maps.get(0, make(0))  # 0 is now the most recently used, so 1 goes first
+    maps.get(2, make(2))
+    assert len(maps) == 2 and 0 in maps and 2 in maps and 1 not in maps
+    assert made == [0, 1, 2]
+    maps.get(1, make(1))
+    assert made == [0, 1, 2, 1] and 0 not in maps
+    # A kept map that no longer stands for its view is made again, in its place.
+    again = maps.get(1, make(1), stale=lambda mm: True)
+    assert made[-1] == 1 and len(made) == 5 and maps.get(1, make(1)) is again
+    with pytest.raises(ValueError):
+        MatchMaps(kept=0)

@@ -22,6 +22,7 @@ does with the corrected poses afterwards:
   prediction may be off: a correlative search of that view's map over the prediction's
   window, polished by ICP; ICP alone when the prediction is within ICP's basin
   (:meth:`FrontEnd.within_icp_basin`). The loop closures of every planner go through it.
+  :class:`MatchMaps` keeps the views' prepared maps for the ones matched most recently.
 
 Frames and conventions are those of :mod:`explore_slam.slam.pose_graph`: ``gtsam.Pose2`` in
 metres and radians, covariances (3, 3) in GTSAM's tangent convention (x, y in the frame of
@@ -62,6 +63,7 @@ __all__ = [
     "FrontEnd",
     "LaserLeg",
     "LoopMeasurement",
+    "MatchMaps",
     "fuse",
     "gate_distance",
     "scan_map",
@@ -413,6 +415,44 @@ def scan_map(
     out = OccupancyGrid.empty(frame, grid)
     out.integrate_scan(gtsam.Pose2(), scan.angles, scan.ranges, scan.hits, grid.hit_extension_m)
     return prepare_map(out, slam.match_window_max_m)
+
+
+class MatchMaps:
+    """The views a strategy matches against, prepared for the correlative matcher (likelihood
+    fields, a few hundred kB each), kept for the ``kept`` views matched most recently.
+
+    The views a robot matches against are the few around it, matched again within a few
+    steps, so the preparation is seldom made twice while memory stays bounded however long
+    the run. Keys are the strategy's own (a node, an arrival)."""
+
+    def __init__(self, kept: int = 32):
+        if kept < 1:
+            raise ValueError(f"kept must be at least 1, not {kept}")
+        self.kept = kept
+        self._maps: dict[int, MatchMap] = {}  # least recently used first
+
+    def __len__(self) -> int:
+        return len(self._maps)
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._maps
+
+    def get(
+        self,
+        key: int,
+        make: Callable[[], MatchMap],
+        stale: Callable[[MatchMap], bool] | None = None,
+    ) -> MatchMap:
+        """View ``key``'s map: the one kept, unless there is none or ``stale`` says it no
+        longer stands for the view; then ``make()``'s, kept in its place. Either way it
+        becomes the most recently used, and the least recently used beyond ``kept`` go."""
+        mm = self._maps.pop(key, None)
+        if mm is None or (stale is not None and stale(mm)):
+            mm = make()
+        self._maps[key] = mm
+        while len(self._maps) > self.kept:
+            del self._maps[next(iter(self._maps))]
+        return mm
 
 
 def _near(a: gtsam.Pose2, b: gtsam.Pose2, xy_m: float, theta_rad: float) -> bool:

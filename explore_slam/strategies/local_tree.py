@@ -51,7 +51,7 @@ from explore_slam.frontier import (
 from explore_slam.grid import GridFrame, OccupancyGrid, box_around, transform_xy
 from explore_slam.navigation import Path, plan, plan_many
 from explore_slam.sim.lidar import Scan
-from explore_slam.slam.frontend import FrontEnd, LaserLeg, LoopMeasurement
+from explore_slam.slam.frontend import FrontEnd, LaserLeg, LoopMeasurement, MatchMaps
 from explore_slam.slam.icp import ReferenceScan, prepare
 from explore_slam.slam.pose_graph import PoseGraph, moved_rows
 from explore_slam.slam.scan_match import MatchMap, prepare_map
@@ -87,10 +87,6 @@ _SAME_PLACE_M = 0.5
 #: that sibling's predicted view: within this fraction of the sensor range of its goal.
 _SEEN_FRACTION = 0.8
 _SEEN_RANGE = 0.8
-#: Nodes whose grids are kept prepared for the correlative matcher (likelihood fields, a few
-#: hundred kB each): the nodes a robot matches against are the few around it, revisited
-#: within a few steps, so this bounds memory without fields being made again.
-_MATCH_MAPS_KEPT = 32
 #: Retirement reasons of children no path led to (from the parent, or later).
 _UNREACHABLE = ("unreachable from its parent", "unreachable", "no route to its parent")
 
@@ -143,8 +139,8 @@ class LocalTreeStrategy(Strategy):
         """The scan each node's local map was built from, for the final map."""
         self._refs: dict[int, ReferenceScan] = {}
         """Each node's scan prepared for ICP (search tree, normals), made on first use."""
-        self._match_maps: dict[int, MatchMap] = {}
-        """Nodes' grids prepared for the correlative matcher, least recently used first."""
+        self._match_maps = MatchMaps()
+        """Nodes' grids prepared for the correlative matcher, for those matched last."""
         self._window_cache: tuple[tuple[object, ...], OccupancyGrid] | None = None
         """The last window rendered (:meth:`_window`): its key and the grid."""
         self._arrival_window: OccupancyGrid | None = None
@@ -742,22 +738,16 @@ class LocalTreeStrategy(Strategy):
 
     def _match_map(self, node: int, grid: OccupancyGrid) -> MatchMap:
         """``grid`` (``node``'s own grid rendered for a match) prepared for the correlative
-        matcher (its likelihood fields). The preparation is kept for the
-        :data:`_MATCH_MAPS_KEPT` nodes matched most recently and reused while the render is
-        the same, cell for cell (a node's grid never changes; the render changes only when a
-        correction moves the node by enough to shift a cell), so the work and the memory stay
-        bounded however large the tree grows."""
-        mm = self._match_maps.pop(node, None)
-        if (
-            mm is None
-            or mm.grid.frame != grid.frame
-            or not np.array_equal(mm.grid.logodds, grid.logodds)
-        ):
-            mm = prepare_map(grid, self.cfg.slam.match_window_max_m)
-        self._match_maps[node] = mm
-        while len(self._match_maps) > _MATCH_MAPS_KEPT:
-            del self._match_maps[next(iter(self._match_maps))]
-        return mm
+        matcher (its likelihood fields): kept for the nodes matched last (:class:`MatchMaps`)
+        and reused while the render is the same, cell for cell (a node's grid never changes;
+        the render changes only when a correction moves the node by enough to shift a cell)."""
+        return self._match_maps.get(
+            node,
+            lambda: prepare_map(grid, self.cfg.slam.match_window_max_m),
+            lambda mm: (
+                mm.grid.frame != grid.frame or not np.array_equal(mm.grid.logodds, grid.logodds)
+            ),
+        )
 
     def _ref(self, node: int) -> ReferenceScan:
         """``node``'s own scan prepared for ICP (made on first use)."""

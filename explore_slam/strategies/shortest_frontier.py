@@ -84,7 +84,7 @@ from explore_slam.navigation import (
     traversable_mask,
 )
 from explore_slam.sim.lidar import Scan
-from explore_slam.slam.frontend import FrontEnd, LaserLeg, scan_map
+from explore_slam.slam.frontend import FrontEnd, LaserLeg, MatchMaps, scan_map
 from explore_slam.slam.icp import ReferenceScan, prepare
 from explore_slam.slam.pose_graph import PoseGraph, moved_rows
 from explore_slam.slam.scan_match import MatchMap
@@ -109,9 +109,6 @@ _GROW_MARGIN_M = 10.0
 
 #: Slack on squared radii (cells^2), so that a distance of exactly the radius counts as within.
 _R2_EPS = 1e-9
-#: Arrival scans kept prepared for the correlative matcher (:meth:`_scan_map`): the arrivals a
-#: robot matches against are the few around it, so this bounds memory however long the run.
-_MATCH_MAPS_KEPT = 32
 
 __all__ = [
     "Choice",
@@ -304,9 +301,9 @@ class ShortestFrontierStrategy(Strategy):
         self._pending: Decision | None = None
         self._refs: dict[int, ReferenceScan] = {}
         """Arrival scans prepared for ICP (search tree, normals), made on first use."""
-        self._match_maps: dict[int, MatchMap] = {}
-        """Arrival scans as maps prepared for the correlative matcher, least recently used
-        first (:meth:`_scan_map`)."""
+        self._match_maps = MatchMaps()
+        """Arrival scans as maps prepared for the correlative matcher, for those matched
+        last (:meth:`_scan_map`)."""
         self._scans: list[Scan] = []
         self.n_moved_scans = 0
         """Scans moved in the global map after optimisations, in all (:meth:`refresh`)."""
@@ -476,14 +473,11 @@ class ShortestFrontierStrategy(Strategy):
         """Arrival ``key``'s scan as a map in its own frame, prepared for the correlative
         matcher (:func:`~explore_slam.slam.frontend.scan_map`, as wide as a search window
         can reach), and that frame's pose (the arrival's estimate). The maps are kept for
-        the :data:`_MATCH_MAPS_KEPT` arrivals matched most recently."""
-        mm = self._match_maps.pop(key, None)
-        if mm is None:
-            half = self.cfg.sensor.max_range_m + self.cfg.slam.match_window_max_m + 2 * self.res
-            mm = scan_map(self._scans[key], self.res, half, self.cfg.grid, self.cfg.slam)
-        self._match_maps[key] = mm
-        while len(self._match_maps) > _MATCH_MAPS_KEPT:
-            del self._match_maps[next(iter(self._match_maps))]
+        the arrivals matched last (:class:`MatchMaps`)."""
+        half = self.cfg.sensor.max_range_m + self.cfg.slam.match_window_max_m + 2 * self.res
+        mm = self._match_maps.get(
+            key, lambda: scan_map(self._scans[key], self.res, half, self.cfg.grid, self.cfg.slam)
+        )
         assert self.graph is not None
         return mm, self.graph.pose(key)
 
