@@ -427,7 +427,7 @@ class ShortestFrontierStrategy(Strategy):
                     k,
                     key,
                     scan,
-                    functools.partial(self._icp_ref, k),
+                    functools.partial(self._ref, k),
                     graph.pose(k),
                     functools.partial(self._scan_map, k),
                     self.cfg.grid.hit_extension_m,
@@ -464,10 +464,6 @@ class ShortestFrontierStrategy(Strategy):
         if ref is None:
             ref = self._refs[key] = prepare(self._scans[key].points())
         return ref
-
-    def _icp_ref(self, key: int) -> ReferenceScan | None:
-        """:meth:`_ref`, or None with ``slam.icp`` off (the match is then correlative only)."""
-        return self._ref(key) if self.cfg.slam.icp else None
 
     def _scan_map(self, key: int) -> tuple[MatchMap, gtsam.Pose2]:
         """Arrival ``key``'s scan as a map in its own frame, prepared for the correlative
