@@ -14,6 +14,7 @@ turns a name, a path or a spec into a :class:`World`.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,20 @@ from explore_slam.grid import GridFrame
 
 _REQUIRED = ("image", "resolution", "origin")
 _OPTIONAL = ("negate", "occupied_thresh", "free_thresh", "mode", "starts", "name", "description")
+
+
+class _MapLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, reading every number with an exponent (``5e-2``, ``1E3``,
+    ``2.5e2``) as a float, as YAML 1.2 and map_server's own parser do: PyYAML follows YAML 1.1,
+    which reads one without a decimal point or without the exponent's sign as a string. A
+    quoted number stays a string."""
+
+
+_MapLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
 
 
 def worlds_dir() -> Path:
@@ -168,7 +183,7 @@ def read_world_yaml(path: Path) -> World:
     except (OSError, UnicodeDecodeError) as exc:
         raise WorldError(f"cannot read world file {path}: {exc}") from None
     try:
-        meta = yaml.safe_load(text)
+        meta = yaml.load(text, Loader=_MapLoader)  # a SafeLoader: no Python objects
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""

@@ -185,6 +185,24 @@ def test_integer_origin_and_resolution_are_accepted(tmp_path: Path) -> None:
     assert w.origin == (2.0, -3.0)
 
 
+def test_numbers_written_with_an_exponent_are_numbers(tmp_path: Path) -> None:
+    # PyYAML (YAML 1.1) reads 5e-2 and 2.5e2 as strings; YAML 1.2 and map_server read numbers.
+    img = boxed(20, 30)
+    assert cv2.imwrite(str(tmp_path / "w.pgm"), img)
+    p = tmp_path / "w.yaml"
+    p.write_text(
+        "image: w.pgm\nresolution: 5e-2\norigin: [-1E1, 2.5e0, 0]\n"
+        "occupied_thresh: 6.5e-1\nfree_thresh: .196\nstarts:\n- [-9.5e0, 3e0, 1e-1]\n"
+    )
+    w = load_world(p)
+    assert w.resolution == 0.05
+    assert w.origin == (-10.0, 2.5)
+    assert w.starts == [(-9.5, 3.0, 0.1)]
+    # A quoted number is still a string, and still refused.
+    p.write_text("image: w.pgm\nresolution: '5e-2'\norigin: [0, 0, 0]\n")
+    assert "resolution" in world_error(p)
+
+
 # ------------------------------------------------------------------------------ starts
 
 
