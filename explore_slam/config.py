@@ -257,13 +257,29 @@ class SlamConfig(_Section):
         return self.enabled and self.mode == "full"
 
 
+#: The step and travel budgets of a run whose ``explorer.max_steps`` / ``max_travel_m`` are
+#: left unset: these floors, or what the free space reachable from the start asks for per
+#: square metre where that is more (:meth:`ExplorerConfig.with_budgets`). Over the HouseExpo
+#: plans and procedural worlds of 10 to 5,800 m^2, every planner's complete runs took at most
+#: 0.84 steps and 1.9 m of travel per m^2, the most on the smallest worlds, which the floors
+#: cover. With the floors alone, ``cost`` (explore_lite's choice, which drives about twice as
+#: far as ``sf``) ran out of its 5,000 m on worlds of 100 x 60 m.
+MIN_STEPS, STEPS_PER_M2 = 2000, 2.0
+MIN_TRAVEL_M, TRAVEL_M_PER_M2 = 5000.0, 5.0
+
+
 class ExplorerConfig(_Section):
     """The decision loop and its safety limits."""
 
-    max_steps: int = Field(2000, ge=1)
-    """Step budget: the run ends ``budget_exhausted`` after this many decision steps."""
-    max_travel_m: float = Field(5000.0, gt=0.0)
-    """Travel budget in metres; the run ends ``budget_exhausted`` past it."""
+    max_steps: int | None = Field(None, ge=1)
+    """Step budget: the run ends ``budget_exhausted`` after this many decision steps. Unset
+    (default): ``STEPS_PER_M2`` (2) per square metre of the free space reachable from the
+    start, and no fewer than ``MIN_STEPS`` (2000); the run's ``config.yaml`` records the
+    number."""
+    max_travel_m: float | None = Field(None, gt=0.0)
+    """Travel budget in metres; the run ends ``budget_exhausted`` past it. Unset (default):
+    ``TRAVEL_M_PER_M2`` (5 m) per square metre of the free space reachable from the start,
+    and no less than ``MIN_TRAVEL_M`` (5000 m); the run's ``config.yaml`` records it."""
     stuck_after: int = Field(8, ge=1)
     """The run ends ``stuck`` after this many consecutive steps with no progress."""
     trail_scan_m: float = Field(1.0, ge=0.0)
@@ -304,6 +320,24 @@ class ExplorerConfig(_Section):
     around the robot; beyond that, the robot drives to the farthest ancestor in reach.
     ``branch``: directly to the ancestor where the search branches next, a stop there (its
     induced loop closure, Algorithm 1's merge), then down."""
+
+    def budgets(self, free_area_m2: float) -> tuple[int, float]:
+        """``(max_steps, max_travel_m)`` of a run on a world whose free space reachable from
+        the start is ``free_area_m2`` square metres: those set, else scaled to the area, no
+        less than the floors (0 m^2: the floors)."""
+        area = max(0.0, float(free_area_m2))
+        steps = self.max_steps
+        if steps is None:
+            steps = max(MIN_STEPS, math.ceil(STEPS_PER_M2 * area))
+        travel = self.max_travel_m
+        if travel is None:
+            travel = max(MIN_TRAVEL_M, TRAVEL_M_PER_M2 * area)
+        return steps, travel
+
+    def with_budgets(self, free_area_m2: float) -> ExplorerConfig:
+        """This section with the budgets left unset filled in (:meth:`budgets`)."""
+        steps, travel = self.budgets(free_area_m2)
+        return self.model_copy(update={"max_steps": steps, "max_travel_m": travel})
 
 
 class ShortestFrontierConfig(_Section):

@@ -188,6 +188,10 @@ def run(
     reachable = world.reachable_free(
         (start[0], start[1]), cfg.motion.robot_radius_m, passage_margin_m=world.resolution
     )
+    if cfg.explorer.max_steps is None or cfg.explorer.max_travel_m is None:
+        # Budgets left unset scale with the space to explore (recorded in config.yaml).
+        cfg = cfg.model_copy(deep=True)
+        cfg.explorer = cfg.explorer.with_budgets(float(reachable.sum()) * world.resolution**2)
     metrics = _Metrics(sim, world, reachable)
     if on_setup is not None:
         on_setup(sim, metrics.seen)

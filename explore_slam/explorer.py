@@ -136,6 +136,9 @@ class Explorer:
         guards with the radius and ``stop_distance_m`` alone."""
         self.body = body
         self.config = config
+        self.max_steps, self.max_travel_m = config.budgets(0.0)
+        """The budgets: the config's, or where it leaves them unset the floors (an explorer
+        knows no world to scale them to; :func:`explore_slam.experiment.run` does)."""
         self.observers = list(observers or [])
         self.robot_radius_m = robot_radius_m
         self._passed = np.zeros((0, 2))
@@ -157,7 +160,7 @@ class Explorer:
         dist = 0.0
         idle = 0
         seen_nodes = 0
-        for k in range(self.config.max_steps):
+        for k in range(self.max_steps):
             self.strategy.clock.reset()
             t0 = time.perf_counter()
             decision, arrival = self.strategy.arrive(scan, odom, dist, trail)
@@ -189,12 +192,12 @@ class Explorer:
                 outcome.status = STUCK
                 outcome.reason = f"no progress in {idle} consecutive steps"
                 break
-            if outcome.travel_m > self.config.max_travel_m:
+            if outcome.travel_m > self.max_travel_m:
                 outcome.status = BUDGET
-                outcome.reason = f"travel budget of {self.config.max_travel_m:g} m exhausted"
+                outcome.reason = f"travel budget of {self.max_travel_m:g} m exhausted"
                 break
         else:
-            outcome.reason = f"step budget of {self.config.max_steps} exhausted"
+            outcome.reason = f"step budget of {self.max_steps} exhausted"
         comp = self.strategy.remaining_frontier().completion
         outcome.remaining_frontier_cells = comp.remaining_cells
         if outcome.status == COMPLETE and not comp.complete:

@@ -9,6 +9,7 @@ import yaml
 
 from explore_slam.config import (
     EXACT_ODOMETRY_SIGMA,
+    ExplorerConfig,
     GridConfig,
     MotionConfig,
     RunConfig,
@@ -45,6 +46,23 @@ def test_defaults_validate_and_match_an_empty_config() -> None:
     assert cfg.start == 1 and cfg.start_pose is None
     assert cfg.planner == "dfs" and cfg.noise == "default" and cfg.seed == 0
     assert cfg.grid.resolution_m is None
+
+
+def test_budgets_left_unset_scale_with_the_space_to_explore() -> None:
+    e = ExplorerConfig()
+    assert e.max_steps is None and e.max_travel_m is None
+    assert e.budgets(0.0) == (2000, 5000.0)  # the floors
+    assert e.budgets(300.0) == (2000, 5000.0)  # a floor plan: the floors still
+    assert e.budgets(5799.1) == (11599, pytest.approx(28995.5))  # 2 steps, 5 m per m^2
+    assert e.budgets(-1.0) == (2000, 5000.0)
+    # What is set stays, whatever the area; the other one scales.
+    assert ExplorerConfig(max_steps=7).budgets(1e4) == (7, 50000.0)
+    assert ExplorerConfig(max_travel_m=12.5).budgets(1e4) == (20000, 12.5)
+    filled = e.with_budgets(1e4)
+    assert (filled.max_steps, filled.max_travel_m) == (20000, 50000.0)
+    assert e.max_steps is None  # a copy
+    with pytest.raises(ConfigError, match="max_steps"):
+        parse_config({"explorer": {"max_steps": 0}})
 
 
 def test_config_error_is_a_package_error() -> None:

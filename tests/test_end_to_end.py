@@ -9,12 +9,13 @@ without noise) and campus x16 are marked slow.
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from explore_slam.config import RunConfig, parse_config
-from explore_slam.experiment import RunResult, run
+from explore_slam.config import RunConfig, load_config_file, parse_config
+from explore_slam.experiment import RunResult, run, write_run_folder
 from explore_slam.world import load_world
 from explore_slam.worldgen import random_world
 
@@ -146,6 +147,26 @@ def test_wall_time_budget_ends_a_run() -> None:
     r = run(cfg).result
     assert r["status"] == "budget_exhausted" and "wall-time budget" in r["reason"]
     assert r["n_steps"] == 1 and r["remaining_frontier_cells"] > 0
+
+
+def test_budgets_left_unset_scale_with_the_world_and_are_recorded(tmp_path: Path) -> None:
+    """A large world gets the travel budget of its free space (5 m per m^2 reachable from the
+    start), a small one the floors; what was set stays; config.yaml records the numbers, so
+    a replay of it runs with the same budgets."""
+    big = parse_config(
+        {"world": "rooms:seed=1:w=100:h=60", "planner": "sf", "explorer": {"max_steps": 2}}
+    )
+    res = run(big)
+    area = res.result["reachable_free_cells"] * res.world.resolution**2
+    assert area > 2000.0
+    assert res.config.explorer.max_steps == 2 and res.result["n_steps"] == 2
+    assert res.config.explorer.max_travel_m == pytest.approx(5.0 * area)
+    assert big.explorer.max_travel_m is None  # the caller's config is left as it was
+    out = write_run_folder(res, tmp_path / "run")
+    again = load_config_file(out / "config.yaml")
+    assert again["explorer"]["max_travel_m"] == pytest.approx(5.0 * area)
+    small = _run("tiny", 1, "dfs")
+    assert (small.config.explorer.max_steps, small.config.explorer.max_travel_m) == (2000, 5000.0)
 
 
 def test_result_has_the_contract_keys() -> None:
