@@ -259,7 +259,7 @@ class SlamConfig(_Section):
 
 #: The step and travel budgets of a run whose ``explorer.max_steps`` / ``max_travel_m`` are
 #: left unset: these floors, or what the free space reachable from the start asks for per
-#: square metre where that is more (:meth:`ExplorerConfig.with_budgets`). Over the HouseExpo
+#: square metre where that is more (:meth:`ExplorerConfig.budgets`). Over the HouseExpo
 #: plans and procedural worlds of 10 to 5,800 m^2, every planner's complete runs took at most
 #: 0.84 steps and 1.9 m of travel per m^2, the most on the smallest worlds, which the floors
 #: cover. With the floors alone, ``cost`` (explore_lite's choice, which drives about twice as
