@@ -446,7 +446,9 @@ def sweep(
     if engine not in ("local", "dask"):
         raise ConfigError(f"--engine expects local or dask, got '{engine}'")
     start_list: Any = (
-        "all" if starts.strip().lower() == "all" else parse_int_list(starts, "--starts")
+        "all"
+        if starts.strip().lower() == "all"
+        else parse_int_list(starts, "--starts", "1-3 or 1,4 (or all)")
     )
     if start_list != "all" and 0 in start_list:
         raise ConfigError("--starts counts from 1")

@@ -66,19 +66,20 @@ Engine = Literal["local", "dask"]
 
 
 # ------------------------------------------------------------------------ spec
-def parse_int_list(text: str, what: str) -> list[int]:
+def parse_int_list(text: str, what: str, example: str = "0-2 or 0,4") -> list[int]:
     """``"0-2"`` -> ``[0, 1, 2]``, ``"0,4"`` -> ``[0, 4]``, ``"1-3,7"`` -> ``[1, 2, 3, 7]``.
 
-    Sorted, duplicates dropped. Raises :class:`ConfigError` naming ``what`` on bad text.
+    Sorted, duplicates dropped. Raises :class:`ConfigError` naming ``what`` on bad text, with
+    ``example`` as what a good one looks like.
     """
     out: set[int] = set()
     parts = [p.strip() for p in str(text).split(",") if p.strip()]
     if not parts:
-        raise ConfigError(f"{what} expects a list like 0-2 or 0,4, got '{text}'")
+        raise ConfigError(f"{what} expects a list like {example}, got '{text}'")
     for part in parts:
         m = re.fullmatch(r"(\d+)\s*-\s*(\d+)|(\d+)", part)
         if m is None:
-            raise ConfigError(f"{what} expects a list like 0-2 or 0,4, got '{text}'")
+            raise ConfigError(f"{what} expects a list like {example}, got '{text}'")
         if m.group(3) is not None:
             out.add(int(m.group(3)))
         else:

@@ -259,6 +259,9 @@ def _cases() -> list[Case]:
         Case("run-start-pose-no-room", (*tiny, "--start-pose", "0.25,0.25,0"), ("obstacle",)),
         Case("sweep-start-99", (*sweep_tiny, "{d}/sw-s99", "--starts", "99"), ("99",)),
         Case("sweep-start-0", (*sweep_tiny, "{d}/sw-s0", "--starts", "0"), ("from 1",)),
+        Case(
+            "sweep-start-text", (*sweep_tiny, "{d}/sw-sx", "--starts", "1-x"), ("1-3 or 1,4", "1-x")
+        ),
         # planner, noise and seed as options
         Case("run-unknown-planner", (*tiny, "--start", "1", "--planner", "x"), ("planner", "dfs")),
         Case("run-unknown-noise", (*tiny, "--start", "1", "--noise", "loud"), ("noise", "loud")),
