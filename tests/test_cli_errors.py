@@ -400,3 +400,19 @@ def test_run_folder_lifecycle(fixture_dir: Path) -> None:
     assert json.loads((out / "result.json").read_text())["seed"] == 1
     for name in RUN_FILES:
         assert (out / name).is_file(), name
+
+
+def test_the_progress_bar_runs_to_the_budget_the_run_scaled_to_its_world() -> None:
+    from explore_slam.cli import _ProgressObserver
+    from explore_slam.config import parse_config
+    from explore_slam.experiment import run
+
+    cfg = parse_config({"world": "tiny", "start": 1, "explorer": {"max_steps": None}})
+    bar = _ProgressObserver(cfg)
+    try:
+        assert bar.progress.tasks[0].total is None  # unset: not known before the run
+        res = run(cfg, observers=[bar])
+        assert bar.progress.tasks[0].total == res.config.explorer.max_steps == 2000
+        assert bar.progress.tasks[0].completed == res.result["n_steps"]
+    finally:
+        bar.close()
