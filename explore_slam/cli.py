@@ -262,9 +262,7 @@ class _ProgressObserver:
 
     def on_start(self, strategy: Any) -> None:
         # A budget left unset is known once the run has scaled it to the world.
-        explorer = getattr(getattr(strategy, "cfg", None), "explorer", None)
-        if explorer is not None and explorer.max_steps is not None:
-            self.progress.update(self.task, total=explorer.max_steps)
+        self.progress.update(self.task, total=strategy.cfg.explorer.max_steps)
 
     def on_step(self, step: Any, strategy: Any) -> None:
         self.progress.update(

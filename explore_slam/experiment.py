@@ -174,9 +174,10 @@ def run(
     """
     t_start = time.perf_counter()
     world = world if world is not None else load_world(config.world)
-    cfg = config.effective()
+    # The config the run uses, with what the world decides where the caller left it unset
+    # (the map's resolution here, the budgets below); config.yaml records it.
+    cfg = config.effective().model_copy(deep=True)
     if cfg.grid.resolution_m is None:
-        cfg = cfg.model_copy(deep=True)
         cfg.grid.resolution_m = world.resolution
     start = resolve_start(cfg, world)
     start_pose = gtsam.Pose2(*start)
@@ -188,10 +189,8 @@ def run(
     reachable = world.reachable_free(
         (start[0], start[1]), cfg.motion.robot_radius_m, passage_margin_m=world.resolution
     )
-    if cfg.explorer.max_steps is None or cfg.explorer.max_travel_m is None:
-        # Budgets left unset scale with the space to explore (recorded in config.yaml).
-        cfg = cfg.model_copy(deep=True)
-        cfg.explorer = cfg.explorer.with_budgets(float(reachable.sum()) * world.resolution**2)
+    # Budgets left unset scale with the space to explore.
+    cfg.explorer = cfg.explorer.with_budgets(float(reachable.sum()) * world.resolution**2)
     metrics = _Metrics(sim, world, reachable)
     if on_setup is not None:
         on_setup(sim, metrics.seen)
