@@ -107,6 +107,13 @@ class GridConfig(_Section):
     hit_extension_m: float = Field(0.05, ge=0.0)
     """A hit marks occupied the cell this far past the measured range, metres (cells up to the
     range are freed): a return from a surface on a cell boundary then marks the obstacle cell."""
+    beam_fill_m: float = Field(0.15, ge=0.0)
+    """Between two adjacent beams, the cells neither beam passed through are freed too, up to
+    the nearer return and as far as the beams lie at most this far apart, metres (0 maps
+    the beams alone). A fine grid otherwise keeps unknown specks between the beams of one
+    scan (with 360 beams, beyond 2.9 m on a 5 cm grid), which count against coverage and
+    which frontier detection must tell from true boundaries; a thing between two beams
+    this close would be narrower than this."""
 
 
 class FrontierConfig(_Section):

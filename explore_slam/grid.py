@@ -170,6 +170,8 @@ class OccupancyGrid:
         in metres, ``hits`` (n,) bool. Every cell a beam passes through gets ``l_free``, the
         cell where a hit beam ends gets ``l_occ`` (taking precedence over free in the same
         scan), and a beam without a hit frees cells up to its range and marks nothing past it.
+        Between two adjacent beams at most ``config.beam_fill_m`` apart, the cells neither
+        passed through are freed up to the nearer of their ranges (short of the cell there).
         Each cell is updated at most once per scan.
 
         With ``hit_extension_m > 0`` a hit beam frees the cells before the cell of its
@@ -198,6 +200,9 @@ class OccupancyGrid:
             c.l_min,
             c.l_max,
             float(hit_extension_m),
+            1.0,
+            True,
+            c.beam_fill_m,
         )
         return scan_box(self.frame, pose, ranges, hit_extension_m)
 
@@ -242,6 +247,7 @@ def accumulate_scan(
         float(hit_extension_m),
         float(sign),
         False,
+        config.beam_fill_m,
     )
     return scan_box(frame, pose, ranges, hit_extension_m)
 
@@ -311,9 +317,11 @@ def _integrate(
     hit_ext: float = 0.0,
     scale: float = 1.0,
     clamp: bool = True,
+    fill_m: float = 0.0,
 ) -> None:
     """Add one scan's log-odds (times ``scale``) to ``logodds``, clamped to ``[l_min, l_max]``
-    after the update if ``clamp`` (:meth:`OccupancyGrid.integrate_scan`)."""
+    after the update if ``clamp`` (:meth:`OccupancyGrid.integrate_scan`; ``fill_m`` is
+    ``GridConfig.beam_fill_m``)."""
     rows, cols = logodds.shape
     n = angles.shape[0]
     # Bounding box of the scan, so the scratch marks stay small.
@@ -346,6 +354,8 @@ def _integrate(
             _mark(marks, r0, c0, int(math.floor(py)), int(math.floor(px)), np.uint8(2))
         else:
             _trace(marks, r0, c0, gx, gy, ex, ey, np.uint8(2) if hits[i] else np.uint8(1))
+    if fill_m > 0.0 and n > 1:
+        _fill_between(marks, r0, c0, gx, gy, stheta, angles, ranges, res, fill_m)
     for rr in range(r1 - r0):
         for cc in range(c1 - c0):
             m = marks[rr, cc]
@@ -358,6 +368,59 @@ def _integrate(
                 elif v > l_max:
                     v = l_max
             logodds[r0 + rr, c0 + cc] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_between(
+    marks: np.ndarray,
+    r0: int,
+    c0: int,
+    gx: float,
+    gy: float,
+    stheta: float,
+    angles: np.ndarray,
+    ranges: np.ndarray,
+    res: float,
+    fill_m: float,
+) -> None:
+    """Free the cells between adjacent beams that neither beam passed through.
+
+    Beyond the range where two adjacent beams lie more than a cell apart, a scan leaves
+    unknown cells between them. Up to the nearer of the two ranges, and as far as the beams
+    lie at most ``fill_m`` apart, rays between them (no more than a cell apart) free the
+    cells before their ends: the space between two returns, narrower than ``fill_m``, is free
+    (a thing in it would be narrower than that). The cell at a ray's end is left alone, so
+    no cell at or past a measured return is freed. The beams are taken in their order, the
+    last with the first (a pair more than ``fill_m`` apart at any range fills nothing).
+    """
+    n = angles.shape[0]
+    for i in range(n):
+        j = i + 1 if i + 1 < n else 0
+        d = angles[j] - angles[i]
+        if d > math.pi:
+            d -= 2.0 * math.pi
+        elif d < -math.pi:
+            d += 2.0 * math.pi
+        ad = abs(d)
+        near = min(ranges[i], ranges[j])
+        if near * ad <= res or fill_m <= res:
+            continue  # the two beams are never more than a cell apart where they may fill
+        reach = min(near, fill_m / ad)
+        m = int(math.ceil(reach * ad / res - 1e-9)) - 1
+        start = max(res / ad - res, 0.0)  # nearer than this the beams are a cell apart
+        for k in range(1, m + 1):
+            a = stheta + angles[i] + d * k / (m + 1)
+            ca, sa = math.cos(a), math.sin(a)
+            _trace(
+                marks,
+                r0,
+                c0,
+                gx + ca * start / res,
+                gy + sa * start / res,
+                gx + ca * reach / res,
+                gy + sa * reach / res,
+                np.uint8(0),
+            )
 
 
 @numba.njit(cache=True, nogil=True, inline="always")

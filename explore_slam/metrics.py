@@ -27,7 +27,9 @@ class SeenMap:
     """What the sensor has seen, in the world's own grid: every scan at its true pose.
 
     A cell is seen once a beam passed through it or ended on it (hits marked the way the
-    maps mark them, ``hit_extension_m`` past the range), however the evidence adds up.
+    maps mark them, ``hit_extension_m`` past the range), or lay between two adjacent beams
+    nearer than their returns (``GridConfig.beam_fill_m``, as the maps take a scan), however
+    the evidence adds up.
 
     The count of seen reachable cells is kept as scans come: a scan changes only the cells
     of its box (:func:`~explore_slam.grid.scan_box`), so those are counted before and after

@@ -25,6 +25,7 @@ from explore_slam.grid import (
 )
 
 CFG = GridConfig()
+BEAMS = GridConfig(beam_fill_m=0.0)  # the beams alone, nothing filled between them
 L_FREE = np.float32(CFG.l_free)
 L_OCC = np.float32(CFG.l_occ)
 
@@ -495,7 +496,7 @@ def check_against_reference(
 def test_integrate_matches_reference_random_scans(seed: int) -> None:
     rng = np.random.default_rng(seed)
     frame = GridFrame(0.1, (-1.3, 0.7), (37, 45))
-    g = OccupancyGrid.empty(frame)
+    g = OccupancyGrid.empty(frame, BEAMS)
     pose = (float(rng.uniform(-2.0, 4.0)), float(rng.uniform(0.0, 5.0)), float(rng.uniform(-3, 3)))
     n = 90
     angles = np.sort(rng.uniform(-math.pi, math.pi, n))
@@ -616,10 +617,92 @@ def test_integrate_matches_reference_hypothesis(
     scan: tuple[GridFrame, tuple[float, float, float], np.ndarray, np.ndarray, np.ndarray],
 ) -> None:
     frame, (x, y, theta), angles, ranges, hits = scan
-    g = OccupancyGrid.empty(frame)
+    g = OccupancyGrid.empty(frame, BEAMS)
     pose = gtsam.Pose2(x, y, theta)
     g.integrate_scan(pose, angles, ranges, hits)
     check_against_reference(g, (pose.x(), pose.y(), pose.theta()), angles, ranges, hits)
+
+
+# ------------------------------------------------------------------------ between beams
+
+
+def _fan(res: float, fill_m: float, ranges: np.ndarray, hits: np.ndarray) -> OccupancyGrid:
+    """A 360-beam scan from the centre of a 14 x 14 m grid of ``res`` metres."""
+    n = round(14.0 / res)
+    g = OccupancyGrid.empty(GridFrame(res, (-7.0, -7.0), (n, n)), GridConfig(beam_fill_m=fill_m))
+    angles = np.linspace(-math.pi, math.pi, len(ranges), endpoint=False)
+    g.integrate_scan(gtsam.Pose2(0.013, -0.021, 0.3), angles, ranges, hits, 0.05)
+    return g
+
+
+def _centre_distances(g: OccupancyGrid) -> np.ndarray:
+    rows, cols = np.indices(g.shape)
+    xy = g.frame.cell_to_xy(np.stack([rows.ravel(), cols.ravel()], 1))
+    return np.hypot(xy[:, 0] - 0.013, xy[:, 1] + 0.021).reshape(g.shape)
+
+
+@pytest.mark.parametrize("res", [0.025, 0.05, 0.1])
+def test_the_space_between_adjacent_beams_is_mapped_up_to_their_returns(res: float) -> None:
+    # 360 beams of 6 m without a return: on a fine grid the beams alone leave cells between
+    # them unknown (beyond 2.9 m at 5 cm); filled between, every cell within 6 m is free.
+    ranges, hits = np.full(360, 6.0), np.zeros(360, bool)
+    d = _centre_distances(_fan(res, 0.15, ranges, hits))
+    beams = _fan(res, 0.0, ranges, hits)
+    filled = _fan(res, 0.15, ranges, hits)
+    inside = d < 6.0 - 1.5 * res
+    assert (filled.free_mask() | ~inside).all()
+    if res < 0.1:
+        assert (~beams.free_mask() & inside).sum() > 100
+    # Nothing farther than the beams' ends, and every cell the beams map, mapped the same.
+    assert not filled.known_mask()[d > 6.0 + res].any()
+    assert (filled.free_mask() | ~beams.free_mask()).all()
+
+
+def test_filling_between_beams_frees_no_cell_at_or_past_a_return() -> None:
+    # A wall 4 m away seen at a slant, and beams alternating long and short: the cells of
+    # the returns stay occupied, none behind them is freed, and between two beams the fill
+    # stops at the nearer return.
+    rng = np.random.default_rng(3)
+    ranges = np.where(np.arange(360) % 2 == 0, 4.0, rng.uniform(1.0, 3.9, 360))
+    hits = np.ones(360, bool)
+    beams = _fan(0.05, 0.0, ranges, hits)
+    filled = _fan(0.05, 0.15, ranges, hits)
+    np.testing.assert_array_equal(filled.occupied_mask(), beams.occupied_mask())
+    d = _centre_distances(filled)
+    extra = filled.free_mask() & ~beams.free_mask()
+    assert extra.any()
+    # Each extra free cell lies between two adjacent beams, nearer than the nearer return.
+    rows, cols = np.nonzero(extra)
+    xy = filled.frame.cell_to_xy(np.stack([rows, cols], 1))
+    bearing = np.arctan2(xy[:, 1] + 0.021, xy[:, 0] - 0.013) - 0.3
+    step = 2 * math.pi / 360
+    i = np.floor((bearing + math.pi) / step).astype(int) % 360
+    nearer = np.minimum(ranges[i], ranges[(i + 1) % 360])
+    assert (d[rows, cols] <= nearer + 0.05 * math.sqrt(0.5) + 1e-9).all()
+
+
+def test_beams_further_apart_than_the_fill_width_are_filled_only_where_close() -> None:
+    # 36 beams, 10 degrees apart: their arc reaches 0.15 m at 0.86 m, and no farther is
+    # anything filled between them.
+    ranges, hits = np.full(36, 5.0), np.zeros(36, bool)
+    beams = _fan(0.05, 0.0, ranges, hits)
+    filled = _fan(0.05, 0.15, ranges, hits)
+    d = _centre_distances(filled)
+    extra = filled.free_mask() & ~beams.free_mask()
+    assert extra.any()
+    assert d[extra].max() <= 0.15 / math.radians(10.0) + 0.05
+
+
+def test_accumulate_fills_between_beams_as_integrate_does() -> None:
+    ranges, hits = np.full(360, 5.0), np.zeros(360, bool)
+    g = _fan(0.05, 0.15, ranges, hits)
+    total = np.zeros(g.shape)
+    angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    cfg = GridConfig(beam_fill_m=0.15)
+    accumulate_scan(
+        total, g.frame, gtsam.Pose2(0.013, -0.021, 0.3), angles, ranges, hits, cfg, 0.05
+    )
+    np.testing.assert_allclose(total, g.logodds, atol=1e-6)
 
 
 # ------------------------------------------------------------------------------ views
