@@ -355,7 +355,7 @@ def _integrate(
         else:
             _trace(marks, r0, c0, gx, gy, ex, ey, np.uint8(2) if hits[i] else np.uint8(1))
     if fill_m > 0.0 and n > 1:
-        _fill_between(marks, r0, c0, gx, gy, stheta, angles, ranges, res, fill_m)
+        _fill_between(marks, r0, c0, gx, gy, stheta, angles, ranges, hits, res, fill_m)
     for rr in range(r1 - r0):
         for cc in range(c1 - c0):
             m = marks[rr, cc]
@@ -380,6 +380,7 @@ def _fill_between(
     stheta: float,
     angles: np.ndarray,
     ranges: np.ndarray,
+    hits: np.ndarray,
     res: float,
     fill_m: float,
 ) -> None:
@@ -389,9 +390,11 @@ def _fill_between(
     unknown cells between them. Up to the nearer of the two ranges, and as far as the beams
     lie at most ``fill_m`` apart, rays between them (no more than a cell apart) free the
     cells before their ends: the space between two returns, narrower than ``fill_m``, is free
-    (a thing in it would be narrower than that). The cell at a ray's end is left alone, so
-    no cell at or past a measured return is freed. The beams are taken in their order, the
-    last with the first (a pair more than ``fill_m`` apart at any range fills nothing).
+    (a thing in it would be narrower than that). The cell at a ray's end is left alone where
+    either beam returned, so no cell at or past a measured return is freed; between two
+    beams without a return it is freed, as theirs are (the edge of what the sensor reaches
+    is then as smooth as the beams'). The beams are taken in their order, the last with the
+    first (a pair more than ``fill_m`` apart at any range fills nothing).
     """
     n = angles.shape[0]
     for i in range(n):
@@ -408,6 +411,7 @@ def _fill_between(
         reach = min(near, fill_m / ad)
         m = int(math.ceil(reach * ad / res - 1e-9)) - 1
         start = max(res / ad - res, 0.0)  # nearer than this the beams are a cell apart
+        end = np.uint8(0) if hits[i] or hits[j] or reach < near else np.uint8(1)
         for k in range(1, m + 1):
             a = stheta + angles[i] + d * k / (m + 1)
             ca, sa = math.cos(a), math.sin(a)
@@ -419,7 +423,7 @@ def _fill_between(
                 gy + sa * start / res,
                 gx + ca * reach / res,
                 gy + sa * reach / res,
-                np.uint8(0),
+                end,
             )
 
 

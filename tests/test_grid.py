@@ -644,12 +644,13 @@ def _centre_distances(g: OccupancyGrid) -> np.ndarray:
 @pytest.mark.parametrize("res", [0.025, 0.05, 0.1])
 def test_the_space_between_adjacent_beams_is_mapped_up_to_their_returns(res: float) -> None:
     # 360 beams of 6 m without a return: on a fine grid the beams alone leave cells between
-    # them unknown (beyond 2.9 m at 5 cm); filled between, every cell within 6 m is free.
+    # them unknown (beyond 2.9 m at 5 cm); filled between, every cell within 6 m is free, up
+    # to the edge of what the beams reach (no teeth between their ends).
     ranges, hits = np.full(360, 6.0), np.zeros(360, bool)
     d = _centre_distances(_fan(res, 0.15, ranges, hits))
     beams = _fan(res, 0.0, ranges, hits)
     filled = _fan(res, 0.15, ranges, hits)
-    inside = d < 6.0 - 1.5 * res
+    inside = d < 6.0
     assert (filled.free_mask() | ~inside).all()
     if res < 0.1:
         assert (~beams.free_mask() & inside).sum() > 100
