@@ -5,11 +5,12 @@ own rules; when those say there is nothing left to do, this module checks the cl
 the assembled map, with a plain definition that no strategy's pruning touches:
 
 * **Frontier cell**: a known-free cell with an unknown 4-neighbour, where the unknown mask was
-  first opened by a ``frontier.unknown_opening_cells`` square (the specks a single scan leaves
-  between its beams border nothing), and with no occupied 8-neighbour (a gap in a wall's
-  surface is no frontier, as in Sec. 3.1). Cells outside the grid are unknown.
-* **Frontier group**: an 8-connected set of frontier cells of at least
-  ``frontier.min_segment_cells`` cells, or of cells spanning ``frontier.min_segment_m``.
+  first opened by a square ``frontier.unknown_opening_m`` wide (specks and slits a scan leaves
+  between its returns border nothing: :meth:`~explore_slam.config.FrontierConfig.opening_cells`),
+  and with no occupied 8-neighbour (a gap in a wall's surface is no frontier, as in Sec. 3.1).
+  Cells outside the grid are unknown.
+* **Frontier group**: an 8-connected set of frontier cells spanning ``frontier.min_segment_m``
+  (:meth:`~explore_slam.config.FrontierConfig.min_cells`).
 * **Reachable**: the robot's body can get onto the group: one of its cells lies within the
   robot's radius plus a cell of a place its centre can reach from where it stands. A frontier
   seen through a door the disc does not pass is not reachable.
@@ -72,16 +73,20 @@ _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 _SQUARE = np.ones((3, 3), dtype=np.uint8)
 
 
-def frontier_mask(tristate: np.ndarray, config: FrontierConfig) -> np.ndarray:
-    """Frontier cells of a tri-state grid by the plain definition above: bool ``(rows, cols)``."""
+def frontier_mask(tristate: np.ndarray, config: FrontierConfig, resolution: float) -> np.ndarray:
+    """Frontier cells of a tri-state grid of ``resolution`` metres by the plain definition
+    above: bool ``(rows, cols)``."""
     tri = np.asarray(tristate)
-    unknown = np.ones((tri.shape[0] + 2, tri.shape[1] + 2), dtype=np.uint8)
-    unknown[1:-1, 1:-1] = tri == UNKNOWN  # the border: outside the grid is unknown
-    k = config.unknown_opening_cells
+    k = config.opening_cells(resolution)
+    # Outside the grid is unknown: a border as deep as the opening reaches, so that beyond
+    # it the opened mask is unknown too (the opening's own border value).
+    p = k // 2 + 1
+    unknown = np.ones((tri.shape[0] + 2 * p, tri.shape[1] + 2 * p), dtype=np.uint8)
+    unknown[p:-p, p:-p] = tri == UNKNOWN
     if k > 1:
         se = np.ones((k, k), dtype=np.uint8)
         unknown = cv2.morphologyEx(unknown, cv2.MORPH_OPEN, se, borderValue=1)
-    near_unknown = cv2.dilate(unknown, _CROSS)[1:-1, 1:-1].view(bool)
+    near_unknown = cv2.dilate(unknown, _CROSS)[p:-p, p:-p].view(bool)
     near_occ = cv2.dilate((tri == OCCUPIED).view(np.uint8), _SQUARE).view(bool)
     return (tri == FREE) & near_unknown & ~near_occ
 
@@ -278,7 +283,7 @@ def check_completion(
     :meth:`Completion.path_to`.
     """
     tri = np.asarray(tristate)
-    mask = frontier_mask(tri, frontier)
+    mask = frontier_mask(tri, frontier, resolution)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
     fewest = frontier.min_cells(resolution)
     keep = [j for j in range(1, n) if stats[j, cv2.CC_STAT_AREA] >= fewest]

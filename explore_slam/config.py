@@ -132,25 +132,46 @@ class FrontierConfig(_Section):
     the narrow shadows of posts and door jambs, which 5 splits into extra segments)."""
     max_segment_deg: float = Field(120.0, gt=0.0, le=360.0)
     """Segments wider than this are split into ceil(dtheta / max) parts (Fig. 4), degrees."""
-    min_segment_cells: int = Field(3, ge=1)
-    """Segments with fewer frontier cells are dropped (and counted), unless their cells span
-    ``min_segment_m``: specks of a cell or two are noise on a grid of any resolution."""
+    min_segment_cells: int | None = Field(None, ge=1)
+    """If set, a segment of at least this many frontier cells is kept whatever its cells span
+    (and one of fewer only if they span ``min_segment_m``). Unset (default), the length alone
+    decides, so the rule is the same in metres on a grid of any resolution."""
     min_segment_m: float = Field(0.3, gt=0.0)
-    """A segment whose cells span this length is kept however few they are, metres
-    (:func:`cells_for`: 3 cells at 0.1 m, 2 at 0.2 m). A frontier cell has no wall among its
-    neighbours, so a passage ``k`` cells wide shows ``k - 2`` of them across it: on a coarse
-    grid, a door a robot passes would show fewer than ``min_segment_cells``."""
+    """Segments whose cells span less are dropped (and counted), metres (:func:`cells_for`:
+    3 cells at 0.1 m, 6 at 0.05 m, 2 at 0.2 m): specks of frontier are noise, and a frontier
+    cell has no wall among its neighbours, so a passage ``k`` cells wide shows ``k - 2`` of
+    them across it (a door on a coarse grid shows few)."""
     cross_check: Literal["paper", "neighbours"] = "neighbours"
     """Maps merged for the cross-check of Fig. 3: ``paper`` = current, parent and previous;
     ``neighbours`` adds the maps of visited nodes within two sensor ranges (see local_tree.py)."""
+    unknown_opening_m: float = Field(0.3, ge=0.0)
+    """Width of the square morphological opening applied to the unknown mask before the
+    free/unknown boundary test (not in the paper), metres, rounded down to an odd number of
+    cells (:meth:`opening_cells`: 3 at 0.1 m, 5 at 0.05 m): unknown specks and slits
+    narrower than this border no frontier, such as the gaps one scan leaves between beams at
+    long range, or between its returns along a wall it sees at a slant. The robot passes
+    no slit this narrow."""
     unknown_opening_cells: int = Field(3, ge=1, le=15)
-    """Side in cells of the square morphological opening applied to the unknown mask before the
-    free/unknown boundary test (not in the paper): unknown specks narrower than this, such as
-    the gaps one scan leaves between beams at long range, border no frontier. 1 disables it."""
+    """The opening is never narrower than this many cells (odd; on a coarse grid, where
+    ``unknown_opening_m`` rounds to fewer). With ``unknown_opening_m: 0``, 1 disables it."""
 
     def min_cells(self, resolution: float) -> int:
         """Fewest frontier cells of a kept segment on a grid of ``resolution`` metres."""
-        return min(self.min_segment_cells, cells_for(self.min_segment_m, resolution))
+        return _fewest(self.min_segment_cells, self.min_segment_m, resolution)
+
+    def opening_cells(self, resolution: float) -> int:
+        """Side in cells of the unknown mask's opening on a grid of ``resolution`` metres: the
+        odd number of cells that ``unknown_opening_m`` holds, and at least
+        ``unknown_opening_cells``."""
+        n = math.floor(self.unknown_opening_m / resolution + 1e-9)
+        return max(self.unknown_opening_cells, n if n % 2 else n - 1, 1)
+
+
+def _fewest(cells: int | None, length_m: float, resolution: float) -> int:
+    """The fewest cells of a frontier kept: those spanning ``length_m`` on a grid of
+    ``resolution`` metres, or ``cells`` if that is fewer (None: the length alone)."""
+    n = cells_for(length_m, resolution)
+    return n if cells is None else min(cells, n)
 
 
 class NavigationConfig(_Section):
@@ -391,13 +412,14 @@ class CostConfig(_Section):
     ``potential_scale``)."""
     gain_scale: float = Field(1.0, ge=0.0)
     """Weight of a frontier's size, per frontier cell (explore_lite's ``gain_scale``)."""
-    min_frontier_cells: int = Field(3, ge=1)
-    """Frontiers (8-connected groups of frontier cells) with fewer cells are not candidates,
-    unless their cells span ``min_frontier_m`` (explore_lite's ``min_frontier_size``; the
-    completion check's groups start as ``frontier.min_segment_cells`` and ``_m`` say)."""
+    min_frontier_cells: int | None = Field(None, ge=1)
+    """If set, a frontier (8-connected group of frontier cells) of at least this many cells is
+    a candidate whatever its cells span (explore_lite's ``min_frontier_size`` counts cells).
+    Unset (default), ``min_frontier_m`` alone decides, on a grid of any resolution, as for
+    the completion check's groups (``frontier.min_segment_m``)."""
     min_frontier_m: float = Field(0.3, gt=0.0)
-    """A frontier whose cells span this length is a candidate however few they are, metres
-    (:func:`cells_for`), so that a door on a coarse grid is one."""
+    """Frontiers whose cells span less are not candidates, metres (:func:`cells_for`: 3 cells
+    at 0.1 m, 2 at 0.2 m, so that a door on a coarse grid is one)."""
 
     blacklist_radius_m: float = Field(0.5, ge=0.0)
     """A frontier whose representative cell lies within this of a blacklisted goal's frontier
@@ -412,7 +434,7 @@ class CostConfig(_Section):
 
     def min_cells(self, resolution: float) -> int:
         """Fewest frontier cells of a candidate on a grid of ``resolution`` metres."""
-        return min(self.min_frontier_cells, cells_for(self.min_frontier_m, resolution))
+        return _fewest(self.min_frontier_cells, self.min_frontier_m, resolution)
 
 
 class RunConfig(_Section):

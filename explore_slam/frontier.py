@@ -21,19 +21,21 @@ Pure functions over grids; nothing here keeps state. The pipeline:
 5. **Split** (Fig. 4): a run wider than ``max_segment_deg`` becomes
    ``n = ceil(dtheta / max_segment_deg)`` segments of equal angular width.
 6. **Representative** (Eq. 3): the segment's cell nearest to the mean ``(row, col)`` of its cells.
-7. Segments with fewer than ``min_segment_cells`` cells are dropped and counted, unless
-   their cells span ``min_segment_m`` (:meth:`FrontierConfig.min_cells`).
+7. Segments whose cells span less than ``min_segment_m`` are dropped and counted
+   (:meth:`FrontierConfig.min_cells`; with ``min_segment_cells`` set, that many cells suffice).
 
 Conventions. Grids are indexed ``[row, col] = [y, x]`` (row 0 is the lowest ``y``); metric
 positions are in the grid's own frame (:class:`~explore_slam.grid.GridFrame`). Everything
 outside a grid counts as unknown, so known-free cells on the grid's border border the unknown.
 
-One addition to the paper (``FrontierConfig.unknown_opening_cells``): before the free/unknown
-boundary test the unknown mask is morphologically opened, so unknown specks narrower than the
-structuring element border no frontier. A single scan integrated into a fine grid leaves such
-specks between beams (with 360 beams the beam spacing exceeds a 5 cm cell beyond 2.9 m), and
-Eq. 2 cannot reject them when free cells are barely certain (one ``l_free = -0.4`` update leaves
-h = 0.97 bits, so a speck and a true boundary give nearly the same H). Set it to 1 to disable.
+One addition to the paper (``FrontierConfig.unknown_opening_m``): before the free/unknown
+boundary test the unknown mask is morphologically opened, so unknown specks and slits narrower
+than the structuring element (0.3 m, an odd number of cells: :meth:`FrontierConfig.opening_cells`)
+border no frontier. A scan leaves such slits between its returns along a wall it sees at a slant,
+and between its beams where they pass more than a cell apart and the map does not fill between
+them (``GridConfig.beam_fill_m``); Eq. 2 cannot reject them when free cells are barely certain
+(one ``l_free = -0.4`` update leaves h = 0.97 bits, so a speck and a true boundary give nearly
+the same H). The width is in metres so that the rule is the same on a grid of any resolution.
 
 Speed. All image work runs on a crop around the cells that matter (the known-free cells of the
 current map; for the cross-check, the current frontier cells), padded by a margin wider than
@@ -111,10 +113,10 @@ class _Crop:
         return out[0], out[1]
 
 
-def _margin(config: FrontierConfig) -> int:
+def _margin(config: FrontierConfig, resolution: float) -> int:
     """Cells of padding around a region of interest so every operator sees its full support."""
     half_w = config.entropy_window // 2  # Eq. 2 window reach
-    k = config.unknown_opening_cells
+    k = config.opening_cells(resolution)
     opening_reach = 2 * (k // 2) + 1  # erode + dilate, then the 3x3 adjacency test
     return max(half_w, opening_reach, _CANNY_REACH + 1) + 1
 
@@ -149,7 +151,7 @@ def _detect(
         return _Crop(0, 0, empty, empty)
 
     # Work array: the roi plus a margin; cells outside the grid are unknown (log-odds 0).
-    m = _margin(config)
+    m = _margin(config, grid.frame.resolution)
     pr0, pc0 = r0 - m, c0 - m
     sub = np.zeros((r1 - r0 + 2 * m, c1 - c0 + 2 * m), dtype=np.float32)
     gr0, gr1, gc0, gc1 = max(pr0, 0), min(r1 + m, rows), max(pc0, 0), min(c1 + m, cols)
@@ -158,7 +160,7 @@ def _detect(
     free = sub < -t
     occupied = sub > t
     unknown: np.ndarray = (~(free | occupied)).view(np.uint8)
-    k = config.unknown_opening_cells
+    k = config.opening_cells(grid.frame.resolution)
     if k > 1:
         unknown = cv2.morphologyEx(unknown, cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
 
@@ -463,10 +465,11 @@ def _polar_segments(
 
 
 # ---------------------------------------------------------------------------- pipeline
-def context_cells(config: FrontierConfig) -> int:
-    """Cells beyond a region that steps 1-2 read: a map rendered this much larger than a
-    grid gives, inside the grid, exactly the frontier of the larger map."""
-    return _margin(config)
+def context_cells(config: FrontierConfig, resolution: float) -> int:
+    """Cells beyond a region that steps 1-2 read on a grid of ``resolution`` metres: a map
+    rendered this much larger than a grid gives, inside the grid, exactly the frontier of the
+    larger map."""
+    return _margin(config, resolution)
 
 
 def lattice_offset(inner: GridFrame, outer: GridFrame) -> tuple[int, int]:

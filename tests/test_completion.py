@@ -39,7 +39,7 @@ def _check(tri: np.ndarray, robot=(20, 10), used=None):
 
 def test_a_known_room_has_no_frontier() -> None:
     tri = _room()
-    assert not frontier_mask(tri, FRONT).any()
+    assert not frontier_mask(tri, FRONT, RES).any()
     comp = _check(tri)
     assert comp.complete and comp.remaining_cells == 0 and comp.groups == []
 
@@ -47,7 +47,7 @@ def test_a_known_room_has_no_frontier() -> None:
 def test_the_boundary_of_an_unknown_region_is_frontier() -> None:
     tri = _room()
     tri[1:39, 40:59] = UNKNOWN  # the far part of the room, wall to wall, not seen yet
-    mask = frontier_mask(tri, FRONT)
+    mask = frontier_mask(tri, FRONT, RES)
     assert set(np.nonzero(mask)[1]) == {39}  # the known-free column beside the unknown one
     # Its cells beside the walls (an occupied 8-neighbour) are no frontier.
     assert set(np.nonzero(mask)[0]) == set(range(2, 38))
@@ -67,7 +67,7 @@ def test_specks_between_beams_and_gaps_in_a_wall_are_no_frontier() -> None:
     tri[10:12, 45:47] = UNKNOWN  # a 2x2 speck, narrower than the opening
     tri[1:3, :] = OCCUPIED  # a thick outer wall whose surface was not seen along a stretch
     tri[3, 20:26] = UNKNOWN
-    assert not frontier_mask(tri, FRONT).any()
+    assert not frontier_mask(tri, FRONT, RES).any()
     assert _check(tri).complete
 
 
@@ -168,9 +168,9 @@ def _passage(res: float, width_m: float = 0.8) -> np.ndarray:
 @pytest.mark.parametrize("res", [0.05, 0.1, 0.2])
 def test_a_passage_leads_on_at_every_resolution(res: float) -> None:
     # A frontier cell has no wall among its 8 neighbours: the 0.8 m passage's end has
-    # 0.8 / res - 2 of them (2 at 0.2 m). Fewer than frontier.min_segment_cells (3), they
-    # span its 0.3 m of frontier.min_segment_m there: a group, reachable. By the count alone
-    # the passage on a coarse map would be explored to its end and called complete.
+    # 0.8 / res - 2 of them (2 at 0.2 m). Few, they span the 0.3 m of
+    # frontier.min_segment_m: a group, reachable. By a count of 3 cells the passage on a
+    # coarse map would be explored to its end and called complete.
     tri = _passage(res)
     robot = (tri.shape[0] // 2, round(1.0 / res))
     comp = check_completion(tri, res, robot, RADIUS, NAV, FRONT)
@@ -182,11 +182,46 @@ def test_a_passage_leads_on_at_every_resolution(res: float) -> None:
         assert check_completion(tri, res, robot, RADIUS, NAV, count_only).complete
 
 
-def test_the_smallest_segment_is_a_count_or_a_length() -> None:
-    # 3 cells, or fewer where they span 0.3 m.
-    assert [FRONT.min_cells(r) for r in (0.025, 0.05, 0.1, 0.2, 0.5)] == [3, 3, 3, 2, 1]
+def test_the_smallest_segment_is_a_length_or_a_count() -> None:
+    # The cells that span 0.3 m; with a count set, that many suffice where fewer span it.
+    assert [FRONT.min_cells(r) for r in (0.025, 0.05, 0.1, 0.2, 0.5)] == [12, 6, 3, 2, 1]
     assert FrontierConfig(min_segment_cells=5).min_cells(0.05) == 5
     assert FrontierConfig(min_segment_cells=5).min_cells(0.1) == 3
+
+
+def test_the_opening_is_a_width_in_metres_of_at_least_three_cells() -> None:
+    # The odd number of cells in 0.3 m, never fewer than unknown_opening_cells.
+    assert [FRONT.opening_cells(r) for r in (0.02, 0.025, 0.05, 0.1, 0.2, 1.0)] == [
+        15,
+        11,
+        5,
+        3,
+        3,
+        3,
+    ]
+    off = FrontierConfig(unknown_opening_cells=1, unknown_opening_m=0.0)
+    assert [off.opening_cells(r) for r in (0.05, 0.1)] == [1, 1]
+
+
+@pytest.mark.parametrize("res", [0.025, 0.05, 0.1])
+def test_a_slit_in_a_wall_is_no_frontier_and_a_door_is_at_every_resolution(res: float) -> None:
+    # A 0.2 m wall between a known room and the unknown beyond, with a 0.2 m slit the scans
+    # did not see through (1, 2 or 8 cells at 0.1, 0.05 and 0.025 m) and a 0.8 m door they
+    # did not see through either. The slit is narrower than the opening's 0.3 m on every grid.
+    n = round(4.0 / res)
+    tri = np.full((n, n), FREE, dtype=np.int8)
+    tri[0, :] = tri[:, 0] = tri[:, -1] = OCCUPIED  # the room's other walls
+    wall = slice(n // 2, n // 2 + round(0.2 / res))
+    tri[wall, :] = OCCUPIED
+    tri[wall.stop :, :] = UNKNOWN
+    slit = slice(round(0.8 / res), round(1.0 / res))
+    door = slice(round(2.4 / res), round(3.2 / res))
+    tri[wall, slit] = UNKNOWN
+    tri[wall, door] = UNKNOWN
+    mask = frontier_mask(tri, FRONT, res)
+    rows, cols = np.nonzero(mask)
+    assert len(cols) and set(rows) == {wall.start - 1}
+    assert cols.min() >= door.start and cols.max() < door.stop
     assert cells_for(0.3, 0.1) == 3 and cells_for(0.31, 0.1) == 4 and cells_for(0.01, 1.0) == 1
 
 

@@ -125,7 +125,9 @@ def test_room_has_the_two_frontiers() -> None:
     s = _strategy(tri)
     _decide(s)
     # The planner's frontier cells are the completion check's plain ones.
-    assert np.array_equal(s.last_frontier, frontier_mask(tri, s.cfg.frontier))
+    assert np.array_equal(
+        s.last_frontier, frontier_mask(tri, s.cfg.frontier, s.map.frame.resolution)
+    )
     assert sorted(f.size_cells for f in s.last_frontiers) == [5, 28]
     assert len(s.last_candidates) == 2
     near, far = sorted(s.last_candidates, key=lambda c: c.path_m)

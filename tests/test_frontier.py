@@ -257,7 +257,7 @@ def test_unknown_specks_border_no_frontier() -> None:
     mask = frontier_cells(grid_of(g), FrontierConfig())
     assert not mask[19:22, 19:22].any() and not mask[24:27, 9:12].any()
     assert mask[3, 20]
-    raw = frontier_cells(grid_of(g), FrontierConfig(unknown_opening_cells=1))
+    raw = frontier_cells(grid_of(g), FrontierConfig(unknown_opening_cells=1, unknown_opening_m=0))
     assert raw[19:22, 19:22].any()
 
 
@@ -401,7 +401,8 @@ def test_realistic_scan_frontier_is_at_the_doorway_not_the_walls() -> None:
     assert dist.max() > 5.9 and (dist > 5.8).sum() >= 10
     # Without the opening of unknown specks the gaps between beams would add frontier cells
     # inside the lit wedge; with it, every frontier cell is on the wedge's outline.
-    raw = detect_frontiers(grid, (pose.x(), pose.y()), FrontierConfig(unknown_opening_cells=1))
+    no_opening = FrontierConfig(unknown_opening_cells=1, unknown_opening_m=0)
+    raw = detect_frontiers(grid, (pose.x(), pose.y()), no_opening)
     assert int(raw.mask.sum()) > int(result.mask.sum())
 
 
@@ -413,7 +414,7 @@ def reference_frontier(grid: OccupancyGrid, cfg: FrontierConfig) -> np.ndarray:
     lo = np.pad(grid.logodds.astype(np.float64), pad, constant_values=0.0)
     free, occ = lo < -t, lo > t
     unk = ~(free | occ)
-    k = cfg.unknown_opening_cells
+    k = cfg.opening_cells(grid.frame.resolution)
     if k > 1:
         unk = ndimage.binary_opening(unk, structure=np.ones((k, k), bool))
     canny = cv2.Canny(np.where(free, 255, 0).astype(np.uint8), cfg.canny_low, cfg.canny_high) > 0
@@ -562,7 +563,7 @@ def test_context_cells_margin_gives_the_larger_maps_frontier(
     rows, cols = g.shape
     r0, r1 = min(cut[0], rows - 1), max(rows - cut[1], min(cut[0], rows - 1) + 1)
     c0, c1 = min(cut[2], cols - 1), max(cols - cut[3], min(cut[2], cols - 1) + 1)
-    pad = context_cells(cfg)
+    pad = context_cells(cfg, 1.0)
     big = np.pad(g, pad, constant_values=UNK)  # outside the grid is unknown anyway
     sub = big[r0 : r1 + 2 * pad, c0 : c1 + 2 * pad]
     got = frontier_cells(grid_of(sub, 1.0), cfg)[pad:-pad, pad:-pad]

@@ -498,7 +498,7 @@ class Strategy(ABC):
         reach_m = max(nav.goal_tolerance_m, nav.fallback_goal_tolerance_m)
         reach_m += self.cfg.motion.robot_radius_m + nav.clearance_margin_m
         reach_m += self.cfg.explorer.rescan_radius_m
-        margin = math.ceil(reach_m / res) + self.cfg.frontier.unknown_opening_cells + 2
+        margin = math.ceil(reach_m / res) + self.cfg.frontier.opening_cells(res) + 2
         half = max(1, math.ceil(self.cfg.explorer.window_m / res))
         estimates = self.arrival_estimates()
         while True:

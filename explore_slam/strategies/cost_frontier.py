@@ -245,7 +245,7 @@ class CostFrontierStrategy(ShortestFrontierStrategy):
         """The representatives of the frontiers (:func:`frontier_groups` of the plain frontier
         cells, at least :meth:`~explore_slam.config.CostConfig.min_cells`) not near a
         blacklisted one."""
-        mask = frontier_mask(self.map.tristate(), self.cfg.frontier)
+        mask = frontier_mask(self.map.tristate(), self.cfg.frontier, self.map.frame.resolution)
         self.last_frontier = mask
         info.n_frontier_cells = int(mask.sum())
         groups = frontier_groups(mask, self.cfg.cost.min_cells(self.map.frame.resolution))

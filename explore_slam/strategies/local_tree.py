@@ -409,7 +409,7 @@ class LocalTreeStrategy(Strategy):
         fcfg = self.cfg.frontier
         # The merge is rendered a margin larger than the node's grid, so that a cell on the
         # grid's border is no frontier where another map knows what lies beyond it.
-        pad = context_cells(fcfg)
+        pad = context_cells(fcfg, self.res)
         f = grid.frame
         big = GridFrame(
             f.resolution,
@@ -420,14 +420,12 @@ class LocalTreeStrategy(Strategy):
         merged = self._merged_around(self._grid_frame(node), robot_xy, maps, big)
         if fcfg.cross_check == "paper":
             found = detect_frontiers(grid, robot_xy, fcfg, merged=merged)
-            self.count_drop(
-                "fewer cells than frontier.min_segment_cells", found.n_dropped_small_segments
-            )
+            self.count_drop("shorter than frontier.min_segment_m", found.n_dropped_small_segments)
             return found
         near = cv2.dilate(grid.free_mask().astype(np.uint8), np.ones((5, 5), np.uint8))
         cells = frontier_cells(merged, fcfg)[pad:-pad, pad:-pad] & near.astype(bool)
         segments, n_small, n_small_cells = segment_frontiers(cells, grid.frame, robot_xy, fcfg)
-        self.count_drop("fewer cells than frontier.min_segment_cells", n_small)
+        self.count_drop("shorter than frontier.min_segment_m", n_small)
         mask = np.zeros(grid.shape, dtype=bool)
         for seg in segments:
             mask[seg.cells[:, 0], seg.cells[:, 1]] = True
@@ -973,7 +971,7 @@ class LocalTreeStrategy(Strategy):
         rows, cols = window.shape
         grow = 2  # the 5 x 5 neighbourhood read at each cell
         r0, r1, c0, c1 = box_around(cells, grow, (rows, cols))
-        pad = context_cells(self.cfg.frontier)  # what the frontier test reads around them
+        pad = context_cells(self.cfg.frontier, self.res)  # what the frontier test reads around them
         s0, t0 = max(r0 - pad, 0), max(c0 - pad, 0)
         s1, t1 = min(r1 + pad, rows), min(c1 + pad, cols)
         res = window.resolution
