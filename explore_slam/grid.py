@@ -171,7 +171,8 @@ class OccupancyGrid:
         cell where a hit beam ends gets ``l_occ`` (taking precedence over free in the same
         scan), and a beam without a hit frees cells up to its range and marks nothing past it.
         Between two adjacent beams at most ``config.beam_fill_m`` apart, the cells neither
-        passed through are freed up to the nearer of their ranges (short of the cell there).
+        passed through are freed up to the nearer of their ranges (short of the cell there
+        where a beam returned).
         Each cell is updated at most once per scan.
 
         With ``hit_extension_m > 0`` a hit beam frees the cells before the cell of its
@@ -394,7 +395,8 @@ def _fill_between(
     either beam returned, so no cell at or past a measured return is freed; between two
     beams without a return it is freed, as theirs are (the edge of what the sensor reaches
     is then as smooth as the beams'). The beams are taken in their order, the last with the
-    first (a pair more than ``fill_m`` apart at any range fills nothing).
+    first; a pair fills only as far out as it lies at most ``fill_m`` apart (one of a wide
+    field of view's two edges, say, only next to the sensor).
     """
     n = angles.shape[0]
     for i in range(n):
@@ -406,8 +408,8 @@ def _fill_between(
             d += 2.0 * math.pi
         ad = abs(d)
         near = min(ranges[i], ranges[j])
-        if near * ad <= res or fill_m <= res:
-            continue  # the two beams are never more than a cell apart where they may fill
+        if not near * ad > res or fill_m <= res:
+            continue  # the beams are never more than a cell apart where they may fill
         reach = min(near, fill_m / ad)
         m = int(math.ceil(reach * ad / res - 1e-9)) - 1
         start = max(res / ad - res, 0.0)  # nearer than this the beams are a cell apart
