@@ -12,6 +12,7 @@ such factor ends many sigmas from the estimate with a Huber weight below 1."""
 
 from __future__ import annotations
 
+import statistics
 from typing import Any
 
 import pytest
@@ -19,6 +20,7 @@ import pytest
 from explore_slam.config import SlamConfig, build_config
 from explore_slam.experiment import run
 from explore_slam.slam.faults import KINDS
+from explore_slam.world import load_world
 
 #: ``slam.match_gate_chi2`` that lets every match through: the robust loss alone decides.
 OPEN_GATE = "slam.match_gate_chi2=1e12"
@@ -27,9 +29,11 @@ OPEN_GATE = "slam.match_gate_chi2=1e12"
 HOPS = ("explorer.returns=hops",)
 
 
-def explore(world: str, fraction: float, extra: tuple[str, ...] = ()) -> dict[str, Any]:
+def explore(
+    world: str, fraction: float, extra: tuple[str, ...] = (), start: int = 1
+) -> dict[str, Any]:
     sets = [f"slam.corrupt_loop_fraction={fraction}", *extra]
-    return run(build_config(None, sets, world=world, start=1, planner="dfs", seed=0)).result
+    return run(build_config(None, sets, world=world, start=start, planner="dfs", seed=0)).result
 
 
 def check(
@@ -77,11 +81,17 @@ def test_wrong_matches_do_not_spoil_the_map(world: str, open_gate: bool) -> None
 
 @pytest.mark.slow
 @pytest.mark.parametrize("world", ["corridor", "hall"])
-def test_wrong_matches_do_not_spoil_the_map_with_direct_returns(world: str) -> None:
+def test_wrong_matches_do_not_spoil_the_maps_with_direct_returns(world: str) -> None:
     """The default drive (direct returns) matches less often; a fifth of those matches wrong,
-    the gate on, the map stays within 0.01 of the clean run's."""
-    clean, wrong = explore(world, 0.0), explore(world, 0.2)
-    assert clean["status"] == wrong["status"] == "complete"
-    assert wrong["wrong_matches"]["injected"] >= 1
-    assert abs(wrong["map_accuracy"] - clean["map_accuracy"]) <= 0.01
-    assert wrong["coverage"] >= 0.99 and wrong["contacts"] == 0
+    the gate on: over every start of the world, the median map accuracy stays within 0.01 of
+    the clean runs'. One start alone is no measure of it: a refused match is one the clean run
+    made, so the route changes after it, and with no wrong match in the graph one start's map
+    has come out 0.04 worse, another's 0.03 better."""
+    starts = range(1, len(load_world(world).starts) + 1)
+    clean = [explore(world, 0.0, start=s) for s in starts]
+    wrong = [explore(world, 0.2, start=s) for s in starts]
+    assert all(r["status"] == "complete" for r in clean + wrong)
+    assert all(r["wrong_matches"]["injected"] >= 1 for r in wrong)
+    accuracy = [statistics.median(r["map_accuracy"] for r in runs) for runs in (clean, wrong)]
+    assert abs(accuracy[1] - accuracy[0]) <= 0.01
+    assert all(r["coverage"] >= 0.99 and r["contacts"] == 0 for r in wrong)
