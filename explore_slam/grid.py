@@ -355,7 +355,7 @@ def _integrate(
             _mark(marks, r0, c0, int(math.floor(py)), int(math.floor(px)), np.uint8(2))
         else:
             _trace(marks, r0, c0, gx, gy, ex, ey, np.uint8(2) if hits[i] else np.uint8(1))
-    if fill_m > 0.0 and n > 1:
+    if fill_m > res and n > 1:  # beams no more than a cell apart leave nothing to fill
         _fill_between(marks, r0, c0, gx, gy, stheta, angles, ranges, hits, res, fill_m)
     for rr in range(r1 - r0):
         for cc in range(c1 - c0):
@@ -408,7 +408,7 @@ def _fill_between(
             d += 2.0 * math.pi
         ad = abs(d)
         near = min(ranges[i], ranges[j])
-        if not near * ad > res or fill_m <= res:
+        if not near * ad > res:
             continue  # the beams are never more than a cell apart where they may fill
         reach = min(near, fill_m / ad)
         m = int(math.ceil(reach * ad / res - 1e-9)) - 1
