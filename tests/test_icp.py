@@ -243,6 +243,7 @@ def _iterate_args(data: np.lib.npyio.NpzFile, n: int) -> tuple:
         floor,
         np.zeros((3, 3)),
         np.zeros(3),
+        np.zeros(3),
     )
 
 
@@ -256,13 +257,18 @@ def test_a_cycle_of_pairings_is_skipped_bit_for_bit(n: int) -> None:
 
     data = np.load(Path(__file__).parent / "data" / "icp_cycles.npz")
     outcomes = []
+    spans: list[np.ndarray] = []
     for skip in (True, False):
         args = _iterate_args(data, n)
         status, converged = icp._iterate(*args, skip)
         outcomes.append(
             (status, converged, args[5].tobytes(), args[8].tobytes(), args[9].tobytes())
         )
+        spans.append(args[10].copy())
     assert outcomes[0] == outcomes[1]
+    # What is left moving: over the cycle, the range of its poses; iterated on, the last
+    # step, which is one of the cycle's steps and so no larger.
+    assert np.all(spans[0] >= spans[1] - 1e-12) and spans[0].max() > 0.0
     assert outcomes[0][0] == icp._OK and outcomes[0][1] == (n == 0)
 
     import inspect
@@ -288,3 +294,30 @@ def test_a_cycle_of_pairings_is_skipped_bit_for_bit(n: int) -> None:
         sys.settrace(None)
     assert hit, "the cycle was not found"
     assert (plain[0], plain[1], args[5].tobytes()) == outcomes[0][:3]
+
+
+def test_an_answer_left_moving_by_less_than_its_deviation_is_converged(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The corridor registration whose pairings still cycle at the last iteration (case 1
+    above): its poses span 1.2 cm along the corridor, where its standard deviation is 2.2 cm,
+    and less across it and in heading. That is settled, with the span added to the
+    covariance; with no allowance (``SETTLED_SIGMAS`` 0) it is not, as before."""
+    from pathlib import Path
+
+    data = np.load(Path(__file__).parent / "data" / "icp_cycles.npz")
+    max_distance, range_sigma = map(float, data["args1"])
+    guess = gtsam.Pose2(*map(float, data["guess1"]))
+
+    def run() -> icp.IcpResult:
+        out = register(data["points1"], data["reference1"], guess, max_distance, range_sigma)
+        assert out is not None
+        return out
+
+    settled = run()
+    monkeypatch.setattr(icp, "SETTLED_SIGMAS", 0.0)
+    strict = run()
+    assert settled.converged and not strict.converged
+    assert settled.pose.equals(strict.pose, 0.0)
+    grown = np.diag(settled.covariance) - np.diag(strict.covariance)
+    assert np.all(grown >= 0.0) and grown.max() > 0.0

@@ -14,7 +14,9 @@ Point-to-line ICP (Chen & Medioni 1991; Censi, "An ICP variant using a point-to-
 metric", ICRA 2008): each point of the new scan is paired with its nearest reference point,
 the residual is the distance to the reference point's local line (normal from the principal
 axes of its neighbours), and Gauss-Newton with Huber weights solves for the pose. The pairing
-distance shrinks from ``icp_max_distance_m`` to a few range sigmas over the iterations.
+distance shrinks from ``icp_max_distance_m`` to a few range sigmas over the iterations. It has
+converged when its step is negligible, or when what still moves it (pairings that flip back
+and forth as the pose moves by a millimetre) moves it by less than its own standard deviation.
 
 The pairing and the iterations are compiled (numba): the reference points are hashed into a
 square grid of ``CELL_M`` cells once per reference scan, and each nearest-neighbour query
@@ -50,6 +52,9 @@ MAX_ITERATIONS = 30
 CONVERGED_STEP = 1e-5
 #: After the last iteration a step below this (metres / radians) still counts as converged.
 SETTLED_STEP = 1e-3
+#: So does an answer still moving (a last step, or a cycle of pairings) by at most this many
+#: of its own standard deviations in each coordinate.
+SETTLED_SIGMAS = 1.0
 #: Standard deviation of the weak prior that bounds the covariance of unconstrained
 #: directions (metres, or radians for the heading).
 PRIOR_SIGMA = 1.0
@@ -93,6 +98,9 @@ class IcpResult:
     """RMS point-to-line distance of the paired points at ``pose``, metres."""
     n_pairs: int
     converged: bool
+    """The last step was below ``CONVERGED_STEP`` (or ``SETTLED_STEP`` when out of
+    iterations), or the answer still moves by less than ``SETTLED_SIGMAS`` of its standard
+    deviation in every coordinate (see :func:`register`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -190,6 +198,7 @@ def register(
     jtj = np.zeros((3, 3))
     # stats: sum of w * r^2, sum of r^2, number of pairs (of the last iteration).
     stats = np.zeros(3)
+    span = np.zeros(3)
     status, converged = _iterate(
         pts,
         ref,
@@ -201,6 +210,7 @@ def register(
         floor,
         jtj,
         stats,
+        span,
     )
     if status != _OK:
         return None
@@ -214,6 +224,15 @@ def register(
         cov_world = np.linalg.inv(info)
     except np.linalg.LinAlgError:
         return None
+    # Pairings that flip back and forth (a nearest neighbour that changes as the pose moves
+    # by a millimetre) leave the answer moving in a cycle or by a last step above the fixed
+    # bounds. Within ``SETTLED_SIGMAS`` of the registration's own standard deviation that is
+    # settled: iterating on would move it by less than it is uncertain. The motion left is
+    # added to the covariance.
+    settled = bool(converged)
+    if not settled and np.all(span <= SETTLED_SIGMAS * np.sqrt(np.diag(cov_world))):
+        settled = True
+        cov_world = cov_world + np.diag(0.25 * span**2)
     # From (x, y, theta) of the pose in the reference frame to GTSAM's tangent at the pose.
     c, s = math.cos(x[2]), math.sin(x[2])
     a_rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -224,7 +243,7 @@ def register(
         inlier_fraction=n_pairs / len(pts),
         rmse_m=float(math.sqrt(stats[1] / n_pairs)),
         n_pairs=n_pairs,
-        converged=bool(converged),
+        converged=settled,
     )
 
 
@@ -446,6 +465,7 @@ def _iterate(
     floor: float,
     jtj: np.ndarray,
     stats: np.ndarray,
+    span: np.ndarray,
     skip_cycles: bool = True,
 ) -> tuple[int, bool]:
     """Gauss-Newton with Huber weights from the pose ``x`` (3,) (updated in place).
@@ -454,8 +474,10 @@ def _iterate(
     reference point within the pairing distance ``gate`` (metres) and keeps the pair if that
     point has a normal and the sensor stands on the side of the surface the reference saw;
     the distance then shrinks by 0.7 down to ``floor``. Fills ``jtj`` (3, 3, weighted normal
-    equations) and ``stats`` (sum of w r^2, sum of r^2, pairs) of the last iteration; returns
-    ``(outcome, converged)``.
+    equations) and ``stats`` (sum of w r^2, sum of r^2, pairs) of the last iteration, and
+    ``span`` (3,) with how far the answer is still moving: the size of the last step in
+    each coordinate, or over a cycle (below) the range of the poses it passes through;
+    returns ``(outcome, converged)``.
 
     Once the distance is at ``floor`` an iteration is a function of the pose alone, so a pose
     met again exactly (pairings that flip back and forth) starts a cycle that repeats until
@@ -489,6 +511,11 @@ def _iterate(
                         stats[i] = seen_stats[last, i]
                         for j in range(3):
                             jtj[i, j] = seen_jtj[last, i, j]
+                        lo = hi = seen_x[k, i]
+                        for m in range(k + 1, n_seen):
+                            lo = min(lo, seen_x[m, i])
+                            hi = max(hi, seen_x[m, i])
+                        span[i] = hi - lo
                     return _OK, seen_step[last] < SETTLED_STEP
         c, s = math.cos(x[2]), math.sin(x[2])
         for i in range(3):
@@ -552,6 +579,7 @@ def _iterate(
             n_seen += 1
         for i in range(3):
             x[i] += dx[i]
+            span[i] = abs(dx[i])
         gate = max(floor, 0.7 * gate)
         if gate <= floor and step < CONVERGED_STEP:
             return _OK, True
