@@ -16,6 +16,7 @@ import functools
 import itertools
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -148,7 +149,8 @@ class Snapshot:
 
 def _goal_offsets(strategy: FrontierGraphStrategy, d: Decision) -> tuple[float, float]:
     """How far a planned move down ends from its target's frontier cell nearest the robot
-    and from its representative (NaN for any other move)."""
+    (of those farther from it than the goal tolerance, if any) and from its representative
+    (NaN for any other move)."""
     if d.kind != DOWN or d.reason != "planned" or d.target is None or d.goal_xy is None:
         return math.nan, math.nan
     node = strategy.tree.nodes[d.target]
@@ -159,7 +161,10 @@ def _goal_offsets(strategy: FrontierGraphStrategy, d: Decision) -> tuple[float, 
     cells = node.frontier_xy @ m[:2, :2].T + m[:2, 2]
     goal = np.asarray(d.goal_xy)
     here = np.array([d.departure.x(), d.departure.y()])
-    near_end = cells[np.argmin(np.hypot(*(cells - here).T))]
+    # Of the cells the planner would not reach where the robot stands, if any.
+    d_here = np.hypot(*(cells - here).T)
+    far = d_here > strategy.cfg.navigation.goal_tolerance_m
+    near_end = cells[far][np.argmin(d_here[far])] if far.any() else cells[np.argmin(d_here)]
     rep = np.asarray(parent.transformFrom(node.edge_minus.pose.translation()))
     return float(np.hypot(*(goal - near_end))), float(np.hypot(*(goal - rep)))
 
@@ -357,6 +362,27 @@ def test_a_member_is_seen_from_where_its_frontier_begins(goal: str) -> None:
     assert np.mean(chosen <= tol / 2) >= 0.75
     # The two targets differ on this world: the other one is mostly farther.
     assert np.median(other) > 2 * np.median(chosen)
+
+
+def test_a_member_is_not_seen_again_from_where_the_robot_stands() -> None:
+    """A member whose frontier begins within the goal tolerance of the robot is seen from
+    its nearest cell beyond it: the planner would reach the cell within it where the robot
+    stands, and the scan taken there left it frontier. With a 4 m sensor on this plan, such
+    a goal would make a node of the same place, scanned again, hundreds of times over."""
+    plan = Path(__file__).parent / "data" / "houseexpo" / "he_3f422818.yaml"
+    cfg = parse_config(
+        {
+            "world": str(plan),
+            "planner": "bfs",
+            "seed": 1,
+            "sensor": {"max_range_m": 4.0},
+            "explorer": {"max_steps": 150},
+        }
+    )
+    res = run(cfg)
+    assert res.result["status"] == "complete", res.result["reason"]
+    moves = np.array([s.distance_m for s in res.outcome.steps[:-1]])
+    assert not np.any((moves[:-1] < 0.05) & (moves[1:] < 0.05)), "two stops without a move"
 
 
 @pytest.mark.parametrize(("world", "start", "noise"), ORDER_CASES)

@@ -411,12 +411,18 @@ class FrontierGraphStrategy(LocalTreeStrategy):
     ) -> tuple[tuple[float, float], np.ndarray | None]:
         """A member's target and frontier cells in the window frame ``grid_est``: with
         ``bfs.goal = nearest``, the target is the frontier cell nearest to the robot (its
-        latest estimate); else the representative, as ``dfs``'s."""
+        latest estimate), of those farther from it than ``navigation.goal_tolerance_m``;
+        else the representative, as ``dfs``'s. A cell within the tolerance is one the planner
+        reaches where the robot stands: the scan taken there left it frontier, and a visit
+        would only scan it from the same place again (and again, a node each time)."""
         goal, region = super()._goal_and_region(child, grid_est)
         if self.cfg.bfs.goal == "nearest" and region is not None and len(region):
             robot = grid_est.between(self.estimate())
-            k = int(np.argmin(np.hypot(region[:, 0] - robot.x(), region[:, 1] - robot.y())))
-            goal = (float(region[k, 0]), float(region[k, 1]))
+            d = np.hypot(region[:, 0] - robot.x(), region[:, 1] - robot.y())
+            far = np.flatnonzero(d > self.cfg.navigation.goal_tolerance_m)
+            if len(far):
+                k = int(far[np.argmin(d[far])])
+                goal = (float(region[k, 0]), float(region[k, 1]))
         return goal, region
 
     def _inside(self, window: OccupancyGrid, grid_est: gtsam.Pose2, child: Node) -> bool:
