@@ -273,7 +273,8 @@ def default_start(
     """The centre of the free cell farthest from any wall (distance between cell centres) in
     the largest 4-connected free region, heading 0; ties go to the first cell in the order a
     map image reads (top row first, then left to right), as the HouseExpo development set was
-    made.
+    made. Outside the map counts as wall, so a map whose free space reaches its edge is not
+    started at that edge.
     """
     labels, n = ndimage.label(~occupied)
     if n == 0:
@@ -281,7 +282,7 @@ def default_start(
     sizes = np.bincount(labels.ravel())
     sizes[0] = 0
     region = labels == int(sizes.argmax())
-    dist = ndimage.distance_transform_edt(region) * region
+    dist = ndimage.distance_transform_edt(np.pad(region, 1))[1:-1, 1:-1] * region
     top_down = np.flipud(dist)
     r_img, c = np.unravel_index(int(np.argmax(top_down)), top_down.shape)
     r = dist.shape[0] - 1 - int(r_img)

@@ -158,6 +158,13 @@ def test_default_start_is_farthest_from_walls(tmp_path: Path) -> None:
     occ[1:6, 1:3] = False
     occ[1:6, 4:11] = False
     assert default_start(occ, 1.0, (0.0, 0.0)) == (6.5, 3.5, 0.0)
+    # No wall at all: the edge of the map is the wall, so the middle of a 5 x 5 map.
+    assert default_start(np.zeros((5, 5), dtype=bool), 1.0, (0.0, 0.0)) == (2.5, 2.5, 0.0)
+    # Free space up to the left edge: the start keeps off that edge as off a wall (the
+    # cells one in from it tie with those farther right; the leftmost wins).
+    occ = np.ones((5, 8), dtype=bool)
+    occ[1:4, 0:7] = False
+    assert default_start(occ, 1.0, (0.0, 0.0)) == (1.5, 2.5, 0.0)
 
 
 def test_rasterise_contour_on_cell_edges() -> None:
