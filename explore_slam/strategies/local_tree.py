@@ -243,21 +243,29 @@ class LocalTreeStrategy(Strategy):
             self._odometry.append(self._odometry[-1].compose(odometry))
             assert self.current is not None
             node = pending.target
-            if pending.kind != DOWN and self.stopped_short:
+            refused = pending.kind == DOWN and self._refused_at_start(distance_m, pending)
+            if (pending.kind != DOWN and self.stopped_short) or refused:
                 # A leg back that stopped short did not get there: the robot is still on its
-                # way from the node it left, and decides again from there.
+                # way from the node it left, and decides again from there. So does a leg
+                # down stopped where it set out: a node there would see what its parent
+                # saw, and plan the same way again.
                 node = self.current
             self.key_node.append(node)
             if self.stopped_short:
                 self._note_stop(key, scan)
             if node != self.current:
                 self.tree.add_edge_plus(self.current, node, distance_m)
-            if pending.kind == DOWN:
+            if refused:
+                assert pending.target is not None
+                self._retire(pending.target, "the way to it refused where it began", info)
+            if pending.kind == DOWN and not refused:
                 self.previous = self.current
                 self._visit_new(node, key, scan, info)
                 info.kind = "new"
             else:
-                self._revisit(node, key, scan, info)
+                # (After a refused leg down nothing new was seen: no looking again, which
+                # would register the retired child's frontier anew.)
+                self._revisit(node, key, scan, info, look_again=not refused)
                 info.kind = "revisit"
         info.node = node
         self.current = node
@@ -266,6 +274,11 @@ class LocalTreeStrategy(Strategy):
         self._step += 1
         self._last_scan = scan
         return decision, info
+
+    def _refused_at_start(self, distance_m: float, pending: Decision) -> bool:
+        """Whether the leg just driven stopped short before it got away from where it set
+        out: under ``_SAME_PLACE_M`` and half its planned length."""
+        return self.stopped_short and distance_m < min(_SAME_PLACE_M, 0.5 * pending.path_length_m)
 
     def _note_stop(self, key: int, scan: Scan) -> None:
         """Keep the returns of a stop's scan that may have stopped the leg: those within a
@@ -635,11 +648,14 @@ class LocalTreeStrategy(Strategy):
 
     # ------------------------------------------------------------ revisits
     @timed(SLAM)
-    def _revisit(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
+    def _revisit(
+        self, node: int, key: int, scan: Scan, info: Arrival, look_again: bool = True
+    ) -> None:
         """Arrival at a visited node (child to parent): the induced loop closure.
 
-        In ``neighbours`` mode the node then looks for frontiers again, with what its
-        children's maps (merged or only nearby) have brought, whether the loop closed or not.
+        In ``neighbours`` mode (and with ``look_again``) the node then looks for frontiers
+        again, with what its children's maps (merged or only nearby) have brought, whether
+        the loop closed or not.
         """
         child = self.current
         assert child is not None
@@ -660,7 +676,7 @@ class LocalTreeStrategy(Strategy):
                     self._refresh()
             matched = {node} | {self.key_node[i] for i in self.graph.loop_partners(key)}
             self._register_neighbours(key, scan, info, matched)
-        if self.cfg.frontier.cross_check == "neighbours":
+        if look_again and self.cfg.frontier.cross_check == "neighbours":
             self._register_children(node, info, revisit=True)
 
     @timed(SLAM)
