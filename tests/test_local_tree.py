@@ -194,12 +194,9 @@ def _check_dfs(res: RunResult, rec: Recorder) -> None:
     for a, b in moves:
         assert tree.nodes[b].parent == a or tree.nodes[a].parent == b, (a, b)
     # Consecutive arrivals agree with the decisions that led to them; a leg back (up, or
-    # via a visited node) that stopped short leaves the robot at the node it left, and so
-    # does a leg down stopped before it got away from there.
+    # via a visited node) that stopped short leaves the robot at the node it left.
     for prev, snap, row in zip(rec.snaps, rec.snaps[1:], res.steps, strict=False):
-        stopped = row["blocked"] or row["contact"]
-        at_start = row["distance_m"] < min(0.5, 0.5 * row["path_length_m"])
-        if (prev.kind in (UP, VIA) and stopped) or (prev.kind == DOWN and stopped and at_start):
+        if prev.kind in (UP, VIA) and (row["blocked"] or row["contact"]):
             assert snap.node == prev.node
         else:
             assert snap.node == prev.target
@@ -764,40 +761,6 @@ def test_a_leg_up_that_stopped_short_leaves_the_robot_at_the_node_it_left(
     assert refused
     i = next(k for k, s in enumerate(rec.snaps) if s.kind == UP)
     assert rec.snaps[i + 1].node == rec.snaps[i].node != refused[0]
-    assert res.status == "complete" and res.result["coverage"] >= MIN_COVERAGE
-    _check_dfs(res, rec)
-
-
-def test_a_leg_down_refused_where_it_began_retires_its_child(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    # The second leg down is refused before it moves: the robot is still at the node it
-    # left. A node made there would see what that node saw and plan the same leg again
-    # (and again); the robot decides again from the node it left, the child retired.
-    refused: list[int] = []
-    downs = [0]
-    drive = Explorer._drive
-
-    def refusing(self: Explorer, decision, scan):  # type: ignore[no-untyped-def]
-        if decision.kind == DOWN:
-            downs[0] += 1
-            if downs[0] == 2:
-                refused.append(decision.target)
-                self._passed = np.zeros((0, 2))
-                return gtsam.Pose2(), 0.0, False, [], True, self.body.sense()
-        return drive(self, decision, scan)
-
-    monkeypatch.setattr(Explorer, "_drive", refusing)
-    res, rec = _run({"world": "tiny", "start": 1, "noise": "off"})
-    assert refused
-    i = next(k for k, s in enumerate(rec.snaps) if s.target == refused[0])
-    assert rec.snaps[i].kind == DOWN
-    assert rec.snaps[i + 1].node == rec.snaps[i].node != refused[0]
-    # Nothing new was seen there: the node does not look again (which would register the
-    # retired child's frontier anew, and the same leg with it).
-    assert res.steps[i + 1]["arrival"] == "revisit" and res.steps[i + 1]["n_new_children"] == 0
-    child = res.strategy.tree.nodes[refused[0]]
-    assert child.state is NodeState.RETIRED and "refused" in child.retired_reason
     assert res.status == "complete" and res.result["coverage"] >= MIN_COVERAGE
     _check_dfs(res, rec)
 

@@ -243,29 +243,21 @@ class LocalTreeStrategy(Strategy):
             self._odometry.append(self._odometry[-1].compose(odometry))
             assert self.current is not None
             node = pending.target
-            refused = pending.kind == DOWN and self._refused_at_start(distance_m, pending)
-            if (pending.kind != DOWN and self.stopped_short) or refused:
+            if pending.kind != DOWN and self.stopped_short:
                 # A leg back that stopped short did not get there: the robot is still on its
-                # way from the node it left, and decides again from there. So does a leg
-                # down stopped where it set out: a node there would see what its parent
-                # saw, and plan the same way again.
+                # way from the node it left, and decides again from there.
                 node = self.current
             self.key_node.append(node)
             if self.stopped_short:
                 self._note_stop(key, scan)
             if node != self.current:
                 self.tree.add_edge_plus(self.current, node, distance_m)
-            if refused:
-                assert pending.target is not None
-                self._retire(pending.target, "the way to it refused where it began", info)
-            if pending.kind == DOWN and not refused:
+            if pending.kind == DOWN:
                 self.previous = self.current
                 self._visit_new(node, key, scan, info)
                 info.kind = "new"
             else:
-                # (After a refused leg down nothing new was seen: no looking again, which
-                # would register the retired child's frontier anew.)
-                self._revisit(node, key, scan, info, look_again=not refused)
+                self._revisit(node, key, scan, info)
                 info.kind = "revisit"
         info.node = node
         self.current = node
@@ -274,11 +266,6 @@ class LocalTreeStrategy(Strategy):
         self._step += 1
         self._last_scan = scan
         return decision, info
-
-    def _refused_at_start(self, distance_m: float, pending: Decision) -> bool:
-        """Whether the leg just driven stopped short before it got away from where it set
-        out: under ``_SAME_PLACE_M`` and half its planned length."""
-        return self.stopped_short and distance_m < min(_SAME_PLACE_M, 0.5 * pending.path_length_m)
 
     def _note_stop(self, key: int, scan: Scan) -> None:
         """Keep the returns of a stop's scan that may have stopped the leg: those within a
@@ -648,14 +635,11 @@ class LocalTreeStrategy(Strategy):
 
     # ------------------------------------------------------------ revisits
     @timed(SLAM)
-    def _revisit(
-        self, node: int, key: int, scan: Scan, info: Arrival, look_again: bool = True
-    ) -> None:
+    def _revisit(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
         """Arrival at a visited node (child to parent): the induced loop closure.
 
-        In ``neighbours`` mode (and with ``look_again``) the node then looks for frontiers
-        again, with what its children's maps (merged or only nearby) have brought, whether
-        the loop closed or not.
+        In ``neighbours`` mode the node then looks for frontiers again, with what its
+        children's maps (merged or only nearby) have brought, whether the loop closed or not.
         """
         child = self.current
         assert child is not None
@@ -676,7 +660,7 @@ class LocalTreeStrategy(Strategy):
                     self._refresh()
             matched = {node} | {self.key_node[i] for i in self.graph.loop_partners(key)}
             self._register_neighbours(key, scan, info, matched)
-        if look_again and self.cfg.frontier.cross_check == "neighbours":
+        if self.cfg.frontier.cross_check == "neighbours":
             self._register_children(node, info, revisit=True)
 
     @timed(SLAM)
