@@ -5,6 +5,7 @@ direction in the covariance, and the checks that refuse a registration."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -247,15 +248,17 @@ def _iterate_args(data: np.lib.npyio.NpzFile, n: int) -> tuple:
     )
 
 
+#: Two corridor registrations whose pairings cycle at the floor distance (laser odometry).
+CYCLES = Path(__file__).parent / "data" / "icp_cycles.npz"
+
+
 @pytest.mark.parametrize("n", [0, 1])
 def test_a_cycle_of_pairings_is_skipped_bit_for_bit(n: int) -> None:
     """Two laser-odometry registrations of a corridor run whose pairings flip back and forth
     at the floor distance until the last iteration (one ends settled, one not): the outcome
     read from the cycle is bit for bit the one of iterating on, and the cycle is found (the
     line that returns from it runs in the kernel's Python form)."""
-    from pathlib import Path
-
-    data = np.load(Path(__file__).parent / "data" / "icp_cycles.npz")
+    data = np.load(CYCLES)
     outcomes = []
     spans: list[np.ndarray] = []
     for skip in (True, False):
@@ -303,9 +306,7 @@ def test_an_answer_left_moving_by_less_than_its_deviation_is_converged(
     above): its poses span 1.2 cm along the corridor, where its standard deviation is 2.2 cm,
     and less across it and in heading. That is settled, with the span added to the
     covariance; with no allowance (``SETTLED_SIGMAS`` 0) it is not, as before."""
-    from pathlib import Path
-
-    data = np.load(Path(__file__).parent / "data" / "icp_cycles.npz")
+    data = np.load(CYCLES)
     max_distance, range_sigma = map(float, data["args1"])
     guess = gtsam.Pose2(*map(float, data["guess1"]))
 
