@@ -791,8 +791,8 @@ def soak(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress.")] = False,
 ) -> None:
     """Soak: every planner on N random procedural worlds, each run guarded by --timeout; a
-    table of completed / budget_exhausted / stuck / crashed / hung runs and coverage. Exits 1
-    if any run crashed or hung."""
+    table of completed / budget_exhausted / stuck / crashed / hung runs, coverage and the runs
+    in which the robot touched a wall. Exits 1 if any run crashed or hung."""
     import json
 
     from rich.console import Console
@@ -857,7 +857,7 @@ def _print_soak(console: Any, report: Any) -> None:
         )
     )
     t.add_column("planner")
-    for col in (*STATUSES, "complete %", "coverage min", "p5", "median"):
+    for col in (*STATUSES, "complete %", "coverage min", "p5", "median", "contacts"):
         t.add_column(col, justify="right")
 
     def fmt(v: float | None) -> str:
@@ -872,6 +872,7 @@ def _print_soak(console: Any, report: Any) -> None:
             fmt(cov["min"]),
             fmt(cov["p5"]),
             fmt(cov["median"]),
+            str(len(report.touching(p))),
         )
     console.print(t)
     fails = report.failures()
@@ -882,12 +883,21 @@ def _print_soak(console: Any, report: Any) -> None:
         for r in fails:
             f.add_row(r.world, r.spec, r.planner, r.status, fmt(r.coverage), r.reason)
         console.print(f)
+    touched = report.touching()
+    if touched:
+        f = Table(title=f"{len(touched)} runs in which the robot touched a wall")
+        for col in ("world", "spec", "planner", "status", "contacts"):
+            f.add_column(col, justify="right" if col == "contacts" else "left")
+        for r in touched:
+            f.add_row(r.world, r.spec, r.planner, r.status, str(r.contacts))
+        console.print(f)
     c = report.counts()
     met = report.meets_targets()
     console.print(
-        f"targets (0 hangs, 0 crashes, >= {100 * TARGET_COMPLETE:g}% complete): "
+        f"targets (0 hangs, 0 crashes, 0 runs with contacts, >= {100 * TARGET_COMPLETE:g}% "
+        "complete): "
         + ("[green]met[/]" if met else "[red]not met[/]")
-        + f" — {c['hung']} hung, {c['crashed']} crashed, "
+        + f" — {c['hung']} hung, {c['crashed']} crashed, {len(touched)} with contacts, "
         f"{100 * report.complete_fraction():.1f}% complete"
     )
 

@@ -104,6 +104,9 @@ class SoakRun:
     """Wall time of the task in its worker (world, config and run), seconds."""
     traceback: str = ""
     """The traceback of a crash in the run (empty otherwise)."""
+    contacts: int | None = None
+    """Times the robot touched a wall (result.json ``contacts``): each is a defect, as a
+    crash would be on a real robot."""
 
 
 def run_task(task: SoakTask) -> SoakRun:
@@ -148,6 +151,7 @@ def run_task(task: SoakTask) -> SoakRun:
         travel_distance_m=float(r["travel_distance_m"]),
         run_wall_time_s=float(r["wall_time_s"]),
         wall_time_s=time.perf_counter() - t0,
+        contacts=int(r["contacts"]),
     )
 
 
@@ -194,14 +198,24 @@ class SoakReport:
             "median": float(np.median(a)),
         }
 
+    def touching(self, planner: str | None = None) -> list[SoakRun]:
+        """The runs in which the robot touched a wall, in task order."""
+        return [r for r in self.of(planner) if r.contacts]
+
     def failures(self) -> list[SoakRun]:
         """Every run that did not end ``complete``, in task order."""
         return [r for r in self.runs if r.status != "complete"]
 
     def meets_targets(self) -> bool:
-        """The issue's targets: 0 hangs, 0 crashes, >= :data:`TARGET_COMPLETE` complete."""
+        """The targets: 0 hangs, 0 crashes, no run that touched a wall, and at least
+        :data:`TARGET_COMPLETE` complete."""
         c = self.counts()
-        return c["hung"] == 0 and c["crashed"] == 0 and self.complete_fraction() >= TARGET_COMPLETE
+        return (
+            c["hung"] == 0
+            and c["crashed"] == 0
+            and not self.touching()
+            and self.complete_fraction() >= TARGET_COMPLETE
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -218,6 +232,7 @@ class SoakReport:
                     "counts": self.counts(p),
                     "complete_fraction": self.complete_fraction(p),
                     "coverage": self.coverage_stats(p),
+                    "runs_with_contacts": len(self.touching(p)),
                 }
                 for p in self.planners
             },
@@ -225,6 +240,10 @@ class SoakReport:
             "failures": [
                 {k: asdict(r)[k] for k in ("spec", "world", "planner", "status", "reason")}
                 for r in self.failures()
+            ],
+            "contacts": [
+                {k: asdict(r)[k] for k in ("spec", "world", "planner", "status", "contacts")}
+                for r in self.touching()
             ],
             "runs": [asdict(r) for r in self.runs],
         }

@@ -39,7 +39,10 @@ def _check_soak(report: SoakReport, n_worlds: int, min_complete: float = MIN_COM
     assert counts["crashed"] == 0, _describe(report)
     assert counts["hung"] == 0, _describe(report)
     assert report.complete_fraction() >= min_complete, _describe(report)
+    touched = [f"{r.planner} {r.world}: {r.contacts}" for r in report.touching()]
+    assert not touched, touched  # a contact is a defect, as a crash would be
     for r in report.runs:
+        assert r.contacts is not None and r.contacts >= 0
         assert r.coverage is not None and 0.0 < r.coverage <= 1.0
         assert r.world.split(":")[0] in ("rooms", "corridors", "hall", "mixed")
     print(f"soak of {n_worlds} worlds in {report.wall_time_s:.1f} s: {counts}")
@@ -129,6 +132,24 @@ def test_report_statistics_known_answers() -> None:
     assert [f["status"] for f in doc["failures"]] == ["stuck", "hung", "crashed"]
     assert set(STATUSES) == set(doc["summary"]["sf"]["counts"])
     assert np.isfinite(doc["summary"]["dfs"]["complete_fraction"])
+    assert doc["summary"]["dfs"]["runs_with_contacts"] == 0 and doc["contacts"] == []
+
+
+def test_a_run_that_touched_a_wall_is_listed_and_fails_the_targets() -> None:
+    def run(i: int, contacts: int | None) -> SoakRun:
+        r = SoakRun(i, i, f"random:seed={i}", "w", "dfs", "complete", "r", 1.0)
+        r.contacts = contacts
+        return r
+
+    clean = SoakReport(2, ["dfs"], 0, "default", 2, 10.0, runs=[run(0, 0), run(1, 0)])
+    assert clean.meets_targets() and clean.touching() == []
+    rep = SoakReport(3, ["dfs"], 0, "default", 2, 10.0, runs=[run(0, 0), run(1, 2), run(2, None)])
+    assert [r.index for r in rep.touching("dfs")] == [1]
+    assert rep.complete_fraction() == 1.0 and not rep.meets_targets()
+    doc = json.loads(json.dumps(rep.to_dict()))
+    assert doc["summary"]["dfs"]["runs_with_contacts"] == 1
+    listed = {"spec": "random:seed=1", "world": "w", "planner": "dfs", "status": "complete"}
+    assert doc["contacts"] == [{**listed, "contacts": 2}]
 
 
 @pytest.mark.parametrize(
@@ -161,8 +182,9 @@ def test_cli_soak_table_and_report(tmp_path: Path) -> None:
         check=False,
     )
     assert p.returncode == 0, p.stderr
-    assert "complete" in p.stdout and "coverage min" in p.stdout
+    assert "complete" in p.stdout and "coverage min" in p.stdout and "contacts" in p.stdout
     doc = json.loads(out.read_text())
     assert doc["n_worlds"] == 1 and doc["planners"] == ["sf"]
     assert sum(doc["summary"]["sf"]["counts"].values()) == 1
     assert doc["runs"][0]["spec"] == "random:seed=0"
+    assert doc["runs"][0]["contacts"] == 0 and doc["summary"]["sf"]["runs_with_contacts"] == 0
