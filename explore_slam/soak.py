@@ -238,11 +238,11 @@ class SoakReport:
             },
             "meets_targets": self.meets_targets(),
             "failures": [
-                {k: asdict(r)[k] for k in ("spec", "world", "planner", "status", "reason")}
+                _fields(r, ("spec", "world", "planner", "status", "reason"))
                 for r in self.failures()
             ],
             "contacts": [
-                {k: asdict(r)[k] for k in ("spec", "world", "planner", "status", "contacts")}
+                _fields(r, ("spec", "world", "planner", "status", "contacts"))
                 for r in self.touching()
             ],
             "runs": [asdict(r) for r in self.runs],
@@ -250,6 +250,11 @@ class SoakReport:
 
 
 # ------------------------------------------------------------------ workers
+def _fields(run: SoakRun, keys: Sequence[str]) -> dict[str, Any]:
+    """The fields ``keys`` of ``run``, as the report lists a run."""
+    return {k: getattr(run, k) for k in keys}
+
+
 def _worker_main(conn: Connection, runner: Callable[[SoakTask], SoakRun], warm: bool) -> None:
     """A worker: warm up, say ``ready``, then run each task received until ``None``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides on Ctrl-C
