@@ -236,8 +236,15 @@ class SlamConfig(_Section):
     """A scan match whose offset from the graph's predicted relative pose has a squared
     Mahalanobis distance above this (under the prediction's plus the match's covariance, 3
     degrees of freedom; 11.34 is the 99% chi-square quantile) adds no factor (dimensionless)."""
-    register_legs: bool = True
-    """Match each new node's scan against its parent's map: a second measurement of Edge+."""
+    register_legs: Literal["away", "all", "none"] = "away"
+    """Which new nodes' scans are matched against their parent's map, a second measurement of
+    Edge+. ``away`` (default): those reached by a leg that did not set off from the parent
+    (after a climb, a direct return, a move to a node elsewhere in the tree), or that has no
+    laser odometry; a leg from the parent with scans along it joins the two already, as
+    consecutive arrivals are joined for every planner, and the parent is not registered
+    with the arrival again. ``all``: every new node. ``none``: none (the parent may still be
+    among the nearby nodes registered by ICP). ``true`` and ``false`` read as ``all`` and
+    ``none``."""
     chance_loops: bool = True
     """Look for loop closures by chance at nodes the estimate says the robot is near."""
     chance_gate_m: float = Field(3.0, gt=0.0)
@@ -278,6 +285,13 @@ class SlamConfig(_Section):
     replaced on purpose by wrong ones of realistic kinds, drawn from the run's seed: an alias
     along the walls, a small heading error, a thin wall's far face (``slam/faults.py``;
     dimensionless)."""
+
+    @field_validator("register_legs", mode="before")
+    @classmethod
+    def _legs_from_bool(cls, value: object) -> object:
+        if isinstance(value, bool):
+            return "all" if value else "none"
+        return value
 
     @property
     def matching(self) -> bool:

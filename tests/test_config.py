@@ -65,6 +65,13 @@ def test_budgets_left_unset_scale_with_the_space_to_explore() -> None:
         parse_config({"explorer": {"max_steps": 0}})
 
 
+def test_register_legs_takes_its_modes_and_the_old_booleans() -> None:
+    assert RunConfig().slam.register_legs == "away"
+    for given, read in (("all", "all"), ("none", "none"), (True, "all"), (False, "none")):
+        assert parse_config({"slam": {"register_legs": given}}).slam.register_legs == read
+    assert "register_legs" in config_error({"slam": {"register_legs": "sometimes"}})
+
+
 def test_config_error_is_a_package_error() -> None:
     assert issubclass(ConfigError, ExploreSlamError)
 

@@ -677,6 +677,62 @@ def test_neighbours_are_registered_by_the_shared_front_end(monkeypatch: pytest.M
     assert sum(len(r) for _, r, _, _ in calls) > 0
 
 
+@pytest.mark.parametrize("legs", ["away", "all", "none"])
+def test_a_leg_from_the_parent_with_laser_odometry_is_not_registered_again(
+    monkeypatch: pytest.MonkeyPatch, legs: str
+) -> None:
+    # slam.register_legs: "all" matches every new node with its parent, "none" none. "away"
+    # (default) skips a new node reached from its parent with laser odometry along the leg
+    # (the leg's factor registers the two already) and keeps the parent out of the ICP
+    # registrations with nearby nodes; it matches one reached after a leg from elsewhere.
+    from explore_slam.slam.frontend import FrontEnd
+
+    seen: dict[str, list[bool]] = {"matched": [], "skipped": []}
+    register_with = FrontEnd.register_with
+    visit = LocalTreeStrategy._visit_new
+    leg = LocalTreeStrategy._register_leg
+    now: dict[str, object] = {}
+
+    def visited(self, node, key, scan, info):  # type: ignore[no-untyped-def]
+        parent = self.tree.nodes[node].parent
+        from_parent = key > 0 and self.key_node[key - 1] == parent and self._laser_leg
+        now.update(parent_key=self.node_key.get(parent), from_parent=from_parent, legs=0)
+        visit(self, node, key, scan, info)
+        if key > 0:
+            seen["matched" if now["legs"] else "skipped"].append(bool(from_parent))
+
+    def registered(self, node, key, scan, info):  # type: ignore[no-untyped-def]
+        now["legs"] = 1
+        return leg(self, node, key, scan, info)
+
+    def with_refs(self, graph, key, points, references):  # type: ignore[no-untyped-def]
+        if legs == "away" and now.get("from_parent"):
+            assert now["parent_key"] not in [k for k, _ in references]
+        return register_with(self, graph, key, points, references)
+
+    monkeypatch.setattr(LocalTreeStrategy, "_visit_new", visited)
+    monkeypatch.setattr(LocalTreeStrategy, "_register_leg", registered)
+    monkeypatch.setattr(FrontEnd, "register_with", with_refs)
+    res, _ = _run(
+        {
+            "world": "tiny",
+            "start": 1,
+            "noise": "default",
+            "seed": 3,
+            "slam": {"register_legs": legs},
+        }
+    )
+    assert res.result["status"] == "complete"
+    matched, skipped = seen["matched"], seen["skipped"]
+    if legs == "all":
+        assert matched and not skipped
+    elif legs == "none":
+        assert skipped and not matched
+    else:  # from the parent with laser odometry: skipped; from elsewhere: matched
+        assert skipped and all(skipped)
+        assert matched and not any(matched)
+
+
 def test_icp_first_matches_are_as_true_as_the_correlative_search(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -684,6 +740,7 @@ def test_icp_first_matches_are_as_true_as_the_correlative_search(
     # and scan: by ICP alone from the prediction (slam.icp_first) and by the correlative
     # search polished by ICP. Against the true relative pose of the two arrivals, the matches
     # ICP alone lets through are as close as the correlative search's: no alias, no slide.
+    # Every new node is matched with its parent (slam.register_legs "all"), for more matches.
     match = LocalTreeStrategy._match
     made: list[tuple[int, int, bool, object, object]] = []
 
@@ -701,7 +758,14 @@ def test_icp_first_matches_are_as_true_as_the_correlative_search(
     monkeypatch.setattr(LocalTreeStrategy, "_match", both)
     sims = []
     cfg = parse_config(
-        {"planner": "dfs", "world": "corridor", "start": 3, "noise": "default", "seed": 1}
+        {
+            "planner": "dfs",
+            "world": "corridor",
+            "start": 3,
+            "noise": "default",
+            "seed": 1,
+            "slam": {"register_legs": "all"},
+        }
     )
     res = run(cfg, on_setup=lambda sim, seen: sims.append(sim))
     assert res.result["status"] == "complete"

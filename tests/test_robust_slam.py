@@ -27,6 +27,9 @@ OPEN_GATE = "slam.match_gate_chi2=1e12"
 #: Node by node, every return to a parent is a loop match: more matches, so every kind of
 #: wrong one is injected, and more of them for the defences to hold off.
 HOPS = ("explorer.returns=hops",)
+#: On the small ``tiny`` world, every new node matched with its parent too: its few matches
+#: then hold every kind of wrong one.
+TINY = (*HOPS, "slam.register_legs=all")
 
 
 def explore(
@@ -69,7 +72,7 @@ def check(
 
 @pytest.mark.parametrize("open_gate", [False, True], ids=["gate", "open_gate"])
 def test_wrong_matches_do_not_spoil_the_map_tiny(open_gate: bool) -> None:
-    check("tiny", 0.3, open_gate, HOPS)
+    check("tiny", 0.3, open_gate, TINY)
 
 
 @pytest.mark.slow

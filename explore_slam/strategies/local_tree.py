@@ -164,6 +164,8 @@ class LocalTreeStrategy(Strategy):
         self._local_half = config.sensor.max_range_m + 2 * self.res
         self._step = 0
         self._last_scan: Scan | None = None
+        self._laser_leg = False
+        """The last leg's factor came from laser odometry (:meth:`_add_leg`)."""
         self._stops: list[tuple[int, np.ndarray]] = []
         """Each arrival after a leg that stopped short: its key and the returns its scan
         shows near the robot (robot frame), where the guard stopped the leg
@@ -309,6 +311,8 @@ class LocalTreeStrategy(Strategy):
         off from a node's first visit starts from that node's scan, prepared for ICP once for
         this and for the node's registrations (:meth:`_departure_ref`)."""
         leg = self.take_leg()
+        # FrontEnd.add_leg's laser odometry: scans at both ends and along the leg.
+        self._laser_leg = self.wants_trail and self._last_scan is not None and bool(trail)
         self.frontend.add_leg(
             self.graph,
             key,
@@ -359,13 +363,19 @@ class LocalTreeStrategy(Strategy):
         self._placed = np.vstack([self._placed, [[est.x(), est.y(), est.theta()]]])
         self.tree.mark_visited(node, map_id)
         self.node_key[node] = key
-        if self.cfg.slam.matching and self.cfg.slam.register_legs and key > 0:
+        # slam.register_legs "away": a leg from the parent along which laser odometry ran
+        # joins the two already; the parent is matched again only after a leg from elsewhere.
+        legs = self.cfg.slam.register_legs
+        joined = legs == "away" and self._joined_to_parent(node, key)
+        if self.cfg.slam.matching and key > 0 and legs != "none" and not joined:
             self._register_leg(node, key, scan, info)
         matched: set[int] = {node}
         if self.cfg.slam.matching and self.cfg.slam.chance_loops and key > 0:
             self._chance_loop(node, key, scan, info)
         if self.cfg.slam.matching and key > 0:
             matched |= {self.key_node[i] for i in self.graph.loop_partners(key)}
+            if joined:
+                matched.add(self.key_node[key - 1])
             self._register_neighbours(key, scan, info, matched)
         # The leg's odometry went into the graph with the first match that added a factor
         # (the matches are predicted without it, PoseGraph.catch_up); with none, it goes now.
@@ -662,6 +672,15 @@ class LocalTreeStrategy(Strategy):
             self._register_neighbours(key, scan, info, matched)
         if self.cfg.frontier.cross_check == "neighbours":
             self._register_children(node, info, revisit=True)
+
+    def _joined_to_parent(self, node: int, key: int) -> bool:
+        """Arrival ``key`` at the new ``node`` ended a leg that set off from the node's parent
+        with laser odometry along it (scans along the leg, :meth:`_add_leg`): the leg's
+        factor is then a registration of the two scans already."""
+        parent = self.tree.nodes[node].parent
+        if key == 0 or not self._laser_leg or parent is None:
+            return False
+        return self.key_node[key - 1] == parent
 
     @timed(SLAM)
     def _register_leg(self, node: int, key: int, scan: Scan, info: Arrival) -> None:
