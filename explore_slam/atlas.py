@@ -225,7 +225,10 @@ class Atlas:
         into the window (nearest cell, so values are not blurred) and log-odds are added,
         then clamped: the map merge of Algorithm 1, line 8. The placements (each window
         pixel's source pixel in each grid, and the window pixels each grid covers) are
-        computed for all grids at once; only the resampling is done grid by grid.
+        computed for all grids at once; only the resampling is done grid by grid. Most grids
+        lie on the window's cell lattice but for corrections too small to change a cell's
+        nearest source (:func:`_integer_shifts`): those are added as shifted slices, the
+        same cells a warp would pick, at a fraction of its cost.
         """
         est = np.array([(p.x(), p.y(), p.theta()) for _, p in placed]).reshape(-1, 3)
         return self._render([k for k, _ in placed], est, frame_pose, window)
@@ -245,8 +248,15 @@ class Atlas:
             if est is None:
                 est = self._est[rows]
             moves, boxes = _placements(est, self._geometry[rows], frame_pose, window)
-            for k, m, (c0, r0, c1, r1) in zip(nodes, moves, boxes.tolist(), strict=True):
+            shifts = _integer_shifts(moves, boxes)
+            for k, m, (c0, r0, c1, r1), (shifted, sx, sy) in zip(
+                nodes, moves, boxes.tolist(), shifts.tolist(), strict=True
+            ):
                 if c0 >= c1 or r0 >= r1:
+                    continue
+                view = acc[r0:r1, c0:c1]
+                if shifted:
+                    _add_shifted(view, self.grids[k].logodds, sx, sy)
                     continue
                 warped = cv2.warpAffine(
                     self.grids[k].logodds,
@@ -256,7 +266,6 @@ class Atlas:
                     borderMode=cv2.BORDER_CONSTANT,
                     borderValue=0.0,
                 )
-                view = acc[r0:r1, c0:c1]
                 # In place (OpenCV adds float32 as NumPy does, at a third of its time).
                 if cv2.add(view, warped, dst=view) is not view:
                     view += warped
@@ -293,6 +302,65 @@ def _within_reach(
             out[n] = i
             n += 1
     return out[:n]
+
+
+#: A placement is taken for a shift by whole pixels when no pixel's source coordinate lies
+#: within this many pixels of a nearest-pixel rounding boundary: more than the warp's own
+#: rounding of its coordinates (OpenCV's fixed point, 1/1024 of a pixel), so the shift picks
+#: the pixels the warp would.
+SHIFT_MARGIN_PX = 1.0 / 64.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _integer_shifts(moves: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """For each placement (``moves`` (n, 2, 3), a footprint pixel to its grid's pixel, over
+    the footprint ``boxes`` (n, 4) ``c0, r0, c1, r1``): ``(1, dx, dy)`` when the nearest
+    grid pixel of every footprint pixel ``(x, y)`` is ``(x + dx, y + dy)`` (a correction
+    that turned the grid by too little to move any pixel's nearest, and a shift at least
+    :data:`SHIFT_MARGIN_PX` from a rounding boundary), else ``(0, 0, 0)``: a render then
+    copies the grid by a slice instead of resampling it, for the same pixels."""
+    n = moves.shape[0]
+    out = np.zeros((n, 3), dtype=np.int64)
+    for i in range(n):
+        w = max(boxes[i, 2] - boxes[i, 0] - 1, 0)
+        h = max(boxes[i, 3] - boxes[i, 1] - 1, 0)
+        ok = True
+        for r in range(2):
+            # Coordinate r of the grid pixel: a x + b y + t; the shift's part is x (r = 0) or y.
+            a, b, t = moves[i, r, 0], moves[i, r, 1], moves[i, r, 2]
+            if r == 0:
+                spread = abs(a - 1.0) * w + abs(b) * h
+            else:
+                spread = abs(a) * w + abs(b - 1.0) * h
+            # Nearest pixel of t + e for |e| <= spread: floor(t + 0.5 + e), one integer when
+            # t + 0.5 lies far enough inside (k, k + 1).
+            lo = math.floor(t + 0.5 - spread - SHIFT_MARGIN_PX)
+            hi = math.floor(t + 0.5 + spread + SHIFT_MARGIN_PX)
+            if lo != hi:
+                ok = False
+                break
+            out[i, 1 + r] = lo
+        if ok:
+            out[i, 0] = 1
+        else:
+            out[i, 1] = out[i, 2] = 0
+    return out
+
+
+def _add_shifted(view: np.ndarray, grid: np.ndarray, dx: int, dy: int) -> None:
+    """Add to ``view`` the ``grid`` pixels ``(x + dx, y + dy)`` of its pixels ``(x, y)``,
+    nothing where that lies outside ``grid`` (a warp's constant border of 0)."""
+    rows, cols = view.shape
+    gr, gc = grid.shape
+    y0, y1 = max(0, -dy), min(rows, gr - dy)
+    x0, x1 = max(0, -dx), min(cols, gc - dx)
+    if y0 >= y1 or x0 >= x1:
+        return
+    part = view[y0:y1, x0:x1]
+    src = grid[y0 + dy : y1 + dy, x0 + dx : x1 + dx]
+    # In place (OpenCV adds float32 as NumPy does, at a third of its time).
+    if cv2.add(part, src, dst=part) is not part:
+        part += src
 
 
 def _placements(

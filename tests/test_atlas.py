@@ -455,6 +455,75 @@ def test_render_resamples_each_grid_where_it_lands_as_over_the_whole_window(seed
     np.testing.assert_array_equal(got, _render_whole_window(atlas, placed, frame_pose, window))
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_grids_a_correction_barely_turned_are_shifted_as_the_warp_would_place_them(
+    seed: int,
+) -> None:
+    # The grids of a window mostly lie on its cell lattice, moved by small corrections: a
+    # grid turned by too little to change any cell's nearest source, and offset away from a
+    # half cell, is added by a slice shift (_integer_shifts, _add_shifted). The render is bit
+    # for bit the warp's; one offset by half a cell is warped, one offset by at most 0.3 of
+    # a cell and turned by at most 1e-4 rad is shifted.
+    import explore_slam.atlas as atlas_module
+
+    rng = np.random.default_rng(seed)
+    atlas = Atlas(CFG)
+    placed = []
+    res = 0.1
+    must_shift, must_warp = set(), set()
+    for k in range(6):
+        est = gtsam.Pose2(*(rng.integers(-40, 40, 2) * res), rng.uniform(-math.pi, math.pi))
+        grid = OccupancyGrid.empty(GridFrame.around((est.x(), est.y()), 2.0, res), CFG)
+        grid.logodds[:] = rng.normal(0.0, 2.0, grid.shape).astype(np.float32)
+        atlas.add_node(k, grid, est, est.inverse())
+        cells = rng.choice([0.0, 0.02, 0.3, 0.49, 0.5, 0.51], 2) * rng.choice([-1, 1], 2)
+        turn = float(rng.choice([0.0, 1e-5, 1e-4, 3e-3]))
+        if np.abs(cells).max() <= 0.3 and turn <= 1e-4:
+            must_shift.add(k)
+        if 0.5 in np.abs(cells):
+            must_warp.add(k)
+        x, y = est.x() + cells[0] * res, est.y() + cells[1] * res
+        placed.append((k, gtsam.Pose2(x, y, est.theta() + turn)))
+    frame_pose = gtsam.Pose2(float(rng.integers(-5, 5)) * res, 0.0, 0.0)
+    window = GridFrame.around((0.0, 0.0), 6.0, res)
+    shifted = set()
+    add = atlas_module._add_shifted
+
+    def counted(view, grid, dx, dy):  # type: ignore[no-untyped-def]
+        shifted.update(k for k in atlas.grids if atlas.grids[k].logodds is grid)
+        add(view, grid, dx, dy)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(atlas_module, "_add_shifted", counted)
+        got = atlas.render(placed, frame_pose, window).logodds
+    with pytest.MonkeyPatch.context() as mp:  # every grid warped
+        mp.setattr(atlas_module, "_integer_shifts", lambda m, b: np.zeros((len(m), 3), int))
+        warped = atlas.render(placed, frame_pose, window).logodds
+    np.testing.assert_array_equal(got, warped)
+    shown = {k for k, _ in placed if atlas.render([placed[k]], frame_pose, window).logodds.any()}
+    assert must_shift & shown <= shifted and not shifted & must_warp
+
+
+def test_a_placement_is_a_shift_only_where_no_pixel_is_near_a_rounding_boundary() -> None:
+    from explore_slam.atlas import _integer_shifts
+
+    def shift(a: float, b: float, t: float, d: float, e: float, u: float) -> list[int]:
+        moves = np.array([[[a, b, t], [d, e, u]]])
+        return _integer_shifts(moves, np.array([[0, 0, 100, 100]])).tolist()[0]
+
+    assert shift(1, 0, 3.0, 0, 1, -2.0) == [1, 3, -2]  # whole pixels
+    assert shift(1, 0, 3.3, 0, 1, -2.4) == [1, 3, -2]  # rounded to the nearest
+    assert shift(1, 0, 3.6, 0, 1, -2.6) == [1, 4, -3]
+    assert shift(1, 0, 3.5, 0, 1, 0.0)[0] == 0  # on a boundary: warped
+    assert shift(1, 0, 3.495, 0, 1, 0.0)[0] == 0  # within the margin of one
+    # A turn whose sine moves the farthest pixel by more than the room to a boundary.
+    sin = 0.2 / 99
+    assert shift(1, -sin, 3.0, sin, 1, 0.0) == [1, 3, 0]  # 0.2 px of 0.5
+    assert shift(1, -sin, 3.35, sin, 1, 0.0)[0] == 0  # 0.2 px of 0.15
+    assert shift(1.01, 0, 3.0, 0, 1, 0.0)[0] == 0  # another scale: 0.99 px over the box
+
+
 def test_a_grid_cannot_be_changed_once_added() -> None:
     # The map DB keeps each node's grid as its scan made it (a render warps only the box of
     # its known cells, found when it is added): a later write is refused, not lost.
