@@ -660,8 +660,23 @@ def reachable_near(
     the cells is :func:`free_distance`, at most ``radius_cells``; ties go to the smaller
     ``dist``. ``None`` if no reachable cell is that close.
     """
+    src = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    r0, c0 = 0, 0
+    if math.isfinite(radius_cells) and len(src):
+        # A step costs at least a cell, so nothing farther than the radius from every cell
+        # along a row or column is within it: only the box that far around them is searched
+        # (the same cells, in the same order, as searching the whole grid).
+        reach = math.floor(max(radius_cells, 0.0)) + 1
+        rows, cols = free.shape
+        r0, c0 = max(int(src[:, 0].min()) - reach, 0), max(int(src[:, 1].min()) - reach, 0)
+        r1 = min(int(src[:, 0].max()) + reach + 1, rows)
+        c1 = min(int(src[:, 1].max()) + reach + 1, cols)
+        if r0 >= r1 or c0 >= c1:
+            return None
+        free, dist = free[r0:r1, c0:c1], dist[r0:r1, c0:c1]
+        src = src - (r0, c0)
     cols = free.shape[1]
-    to_goal = free_distance(free, cells, max_cost_cells=radius_cells)
+    to_goal = free_distance(free, src, max_cost_cells=radius_cells)
     cand = np.isfinite(to_goal) & np.isfinite(dist)
     if not cand.any():
         return None
@@ -669,7 +684,7 @@ def reachable_near(
     g = to_goal.ravel()[idx]
     d = dist.ravel()[idx]
     best = idx[np.lexsort((d, g))[0]]
-    return (int(best // cols), int(best % cols))
+    return (r0 + int(best // cols), c0 + int(best % cols))
 
 
 def goal_radii(config: NavigationConfig, resolution: float) -> list[float]:
