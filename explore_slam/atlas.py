@@ -266,9 +266,7 @@ class Atlas:
                     borderMode=cv2.BORDER_CONSTANT,
                     borderValue=0.0,
                 )
-                # In place (OpenCV adds float32 as NumPy does, at a third of its time).
-                if cv2.add(view, warped, dst=view) is not view:
-                    view += warped
+                _add_into(view, warped)
         np.clip(acc, self.config.l_min, self.config.l_max, out=acc)
         return OccupancyGrid(acc, window, self.config)
 
@@ -356,11 +354,13 @@ def _add_shifted(view: np.ndarray, grid: np.ndarray, dx: int, dy: int) -> None:
     x0, x1 = max(0, -dx), min(cols, gc - dx)
     if y0 >= y1 or x0 >= x1:
         return
-    part = view[y0:y1, x0:x1]
-    src = grid[y0 + dy : y1 + dy, x0 + dx : x1 + dx]
-    # In place (OpenCV adds float32 as NumPy does, at a third of its time).
-    if cv2.add(part, src, dst=part) is not part:
-        part += src
+    _add_into(view[y0:y1, x0:x1], grid[y0 + dy : y1 + dy, x0 + dx : x1 + dx])
+
+
+def _add_into(view: np.ndarray, src: np.ndarray) -> None:
+    """``view += src`` in place (float32; OpenCV adds as NumPy does, at a third of its time)."""
+    if cv2.add(view, src, dst=view) is not view:
+        view += src
 
 
 def _placements(

@@ -667,10 +667,9 @@ def reachable_near(
         # along a row or column is within it: only the box that far around them is searched
         # (the same cells, in the same order, as searching the whole grid).
         reach = math.floor(max(radius_cells, 0.0)) + 1
-        rows, cols = free.shape
         r0, c0 = max(int(src[:, 0].min()) - reach, 0), max(int(src[:, 1].min()) - reach, 0)
-        r1 = min(int(src[:, 0].max()) + reach + 1, rows)
-        c1 = min(int(src[:, 1].max()) + reach + 1, cols)
+        r1 = min(int(src[:, 0].max()) + reach + 1, free.shape[0])
+        c1 = min(int(src[:, 1].max()) + reach + 1, free.shape[1])
         if r0 >= r1 or c0 >= c1:
             return None
         free, dist = free[r0:r1, c0:c1], dist[r0:r1, c0:c1]

@@ -180,10 +180,24 @@ def test_leg_without_a_trail_is_wheel_odometry() -> None:
     g.add_prior(0, gtsam.Pose2())
     odometry = gtsam.Pose2(1.0, 0.2, 0.3)
     waypoints = np.array([[0.0, 0.0], [1.0, 0.2]])
-    fe.add_leg(g, 1, odometry, 1.02, gtsam.Pose2(), waypoints)
+    assert not fe.add_leg(g, 1, odometry, 1.02, gtsam.Pose2(), waypoints)  # no laser odometry
     g.optimize()
     assert _err(g.pose(1), odometry)[0] < 1e-6
     assert g.n_loops == 0
+
+
+def test_leg_with_a_trail_says_it_is_laser_odometry() -> None:
+    _, odo, scans, _ = _leg(1)
+    fe = _frontend()
+    trail, wheel = _trail(odo, scans)
+    g = PoseGraph(SlamConfig())
+    g.add_prior(0, gtsam.Pose2())
+    waypoints = np.array([[0.0, 0.0], [wheel.x(), wheel.y()]])
+    assert fe.add_leg(g, 1, wheel, 1.0, gtsam.Pose2(), waypoints, scans[0], trail, scans[-1])
+    g.optimize()
+    # The factor is the laser leg's, not the wheel odometry's.
+    laser, _ = fe.laser_leg(scans[0], trail, wheel, scans[-1])
+    assert g.pose(1).equals(laser, 1e-6)
 
 
 def test_registration_with_earlier_scans_corrects_the_graph() -> None:

@@ -175,8 +175,9 @@ class FrontEnd:
         scan: Scan | None = None,
         last_ref: ReferenceScan | None = None,
         leg: LaserLeg | None = None,
-    ) -> None:
-        """The odometry factor ``key - 1 -> key`` of the leg that ended at arrival ``key``.
+    ) -> bool:
+        """The odometry factor ``key - 1 -> key`` of the leg that ended at arrival ``key``;
+        returns whether it came from laser odometry (else wheel odometry).
 
         Wheel odometry with the motion model's covariance of the leg as planned (from
         ``departure`` through ``waypoints``, estimate frame; its turns weigh most), or, with
@@ -195,7 +196,7 @@ class FrontEnd:
         if last_scan is None or scan is None or not trail:
             cov = leg_covariance(departure, waypoints, motion)
             graph.add_odometry(key - 1, key, odometry, distance_m, cov)
-            return
+            return False
         if leg is None:
             leg = self.start_leg(last_scan, last_ref)
         total, cov = leg.close(trail, odometry, scan)
@@ -207,6 +208,7 @@ class FrontEnd:
             [s.odom_sigma_xy_floor_m, s.odom_sigma_xy_floor_m, s.odom_sigma_theta_floor_rad],
         )
         graph.add_odometry(key - 1, key, total, distance_m, cov, floor_sigmas=floor)
+        return True
 
     def laser_leg(
         self,

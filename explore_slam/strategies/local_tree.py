@@ -311,9 +311,7 @@ class LocalTreeStrategy(Strategy):
         off from a node's first visit starts from that node's scan, prepared for ICP once for
         this and for the node's registrations (:meth:`_departure_ref`)."""
         leg = self.take_leg()
-        # FrontEnd.add_leg's laser odometry: scans at both ends and along the leg.
-        self._laser_leg = self.wants_trail and self._last_scan is not None and bool(trail)
-        self.frontend.add_leg(
+        self._laser_leg = self.frontend.add_leg(
             self.graph,
             key,
             odometry,
